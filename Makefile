@@ -1,0 +1,32 @@
+# The two commands of the README: `make sim` (the main job) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: sim test experiment bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+sim: $(STAMP)
+	$(BIN)/swarm experiment fig6b --runs 100 --out out/sim --trajectories
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+experiment: $(STAMP)
+	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories
+	$(BIN)/swarm experiment fig6c --out out/fig6c --trajectories
+
+bench: $(STAMP)
+	$(BIN)/python bench/agent_step.py
+	$(BIN)/python bench/reproduction.py
+
+clean:
+	rm -rf $(VENV) out

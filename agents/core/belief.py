@@ -1,0 +1,98 @@
+"""What every estimator hands the control law, and what it publishes.
+
+Shapes: A agents (the batch axis), K neighbour slots per agent, P particles.
+Relative positions are in the observing robot's own frame: x forward, y left [m].
+Estimators keep their state in the robot's *odometry frame* (the frame its dead-reckoned
+pose ``odom = [x, y, theta]`` lives in), so the robot's own motion (Eq. 11's ``mu_m``) is the
+change of ``odom`` and needs no per-particle rotation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import to_local
+
+
+@dataclass
+class Observations:
+    """Range-and-bearing readings arriving in one step, as a flat list of M events.
+
+    agent: (M,) int agent index in the batch; slot: (M,) int neighbour slot;
+    z: (M, 2) [range [m], bearing [rad]].
+    """
+
+    agent: NDArray[np.intp]
+    slot: NDArray[np.intp]
+    z: NDArray[np.float64]
+
+    @classmethod
+    def empty(cls) -> "Observations":
+        return cls(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 2)))
+
+    @classmethod
+    def from_mask(cls, mask: NDArray[np.bool_], z: NDArray) -> "Observations":
+        """From a (A, K) mask of slots observed this step and readings z (A, K, 2)."""
+        a, k = np.nonzero(mask)
+        return cls(a, k, np.asarray(z)[a, k])
+
+    def __len__(self) -> int:
+        return int(self.agent.shape[0])
+
+
+@dataclass
+class Moments:
+    """Expectations over the belief the control laws need, each (A, K).
+
+    px, py: E[p] [m] (``px = E[e cos a]``, Eq. 14); cos_a, sin_a: E[cos a], E[sin a];
+    valid: slot holds a usable estimate (initialised, and fresh enough under stop-and-go).
+    """
+
+    px: NDArray
+    py: NDArray
+    cos_a: NDArray
+    sin_a: NDArray
+    valid: NDArray[np.bool_]
+
+
+@dataclass
+class BeliefSummary:
+    """Per-neighbour estimate published by an agent.
+
+    mean: (A, K, 2) relative position [m]; cov: (A, K, 2, 2) [m^2]; ess: (A, K) effective
+    sample size (particles; 1 for single-hypothesis estimators); valid: (A, K).
+    """
+
+    mean: NDArray
+    cov: NDArray
+    ess: NDArray
+    valid: NDArray[np.bool_]
+
+
+def odom_to_relative(qx: NDArray, qy: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
+    """Odometry-frame points (A, ...) -> robot-frame relative positions [m]; odom (A, 3) per row."""
+    shape = (-1,) + (1,) * (qx.ndim - 1)
+    ox = odom[:, 0].reshape(shape)
+    oy = odom[:, 1].reshape(shape)
+    return to_local(qx - ox, qy - oy, odom[:, 2].reshape(shape))
+
+
+def relative_to_odom(px: NDArray, py: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
+    """Robot-frame relative positions (M, ...) -> odometry-frame points; odom (M, 3) per row."""
+    shape = (-1,) + (1,) * (px.ndim - 1)
+    c = np.cos(odom[:, 2]).reshape(shape)
+    s = np.sin(odom[:, 2]).reshape(shape)
+    return odom[:, 0].reshape(shape) + c * px - s * py, odom[:, 1].reshape(shape) + s * px + c * py
+
+
+def polar_jacobian_cov(z: NDArray, cov_z: NDArray) -> NDArray:
+    """Covariance of ``p = e [cos a, sin a]`` linearised at z (..., 2) from cov_z (2, 2) -> (..., 2, 2)."""
+    e, a = z[..., 0], z[..., 1]
+    c, s = np.cos(a), np.sin(a)
+    jac = np.empty(z.shape[:-1] + (2, 2))
+    jac[..., 0, 0], jac[..., 0, 1] = c, -e * s
+    jac[..., 1, 0], jac[..., 1, 1] = s, e * c
+    return jac @ cov_z @ np.swapaxes(jac, -1, -2)

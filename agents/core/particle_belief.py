@@ -1,0 +1,186 @@
+"""The Bayesian estimator: a particle filter per neighbour (Algorithm 1, Eq. 11 and Eq. 12).
+
+Each neighbour's relative position is a cloud of P particles (512 in the paper) with weights.
+
+- Prediction (Eq. 11): the robot's own motion moves every particle rigidly, and the unknown
+  motion of the neighbour adds a Gaussian random walk ``Sigma_m = walk_sigma^2 dt I``.
+  The particles are stored in the robot's odometry frame, where the robot's own motion is already
+  accounted for by the change of its odometry pose; because ``Sigma_m`` is isotropic it is the same
+  in every frame, so prediction is one noise draw per particle and no rotation.
+- Update (Eq. 12): weights times ``pdf_z(z - x)`` in (range, bearing), the bearing difference wrapped.
+- Initialisation (not stated in the paper): P draws from the first observation's own noise model,
+  ``(e, a) ~ N(z, Sigma_z)``, placed at the robot's pose of that moment.
+- Resampling (not stated): systematic, when the effective sample size falls below
+  ``resample_threshold * P``, with the injected generator (see :mod:`agents.core.resampling`).
+
+Particles are float32: at arena scale (metres) that is sub-micrometre resolution, and it halves
+the memory traffic of the per-step pass, which dominates the cost of a thousand-run batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
+from .estimator import Estimator
+from .geometry import to_local
+from .range_bearing import RangeBearingNoise
+from .resampling import SCHEMES, effective_sample_size
+
+DEFAULT_PARTICLES = 512
+DEFAULT_WALK_SIGMA = 0.1  # [m / sqrt(s)]: ~0.14 m of unexplained neighbour motion per 2 s observation period
+
+
+@dataclass
+class ParticleState:
+    """qx, qy: (A, K, P) float32 particle positions in the odometry frame [m]; w: (A, K, P) float32
+    normalised weights; initialized: (A, K) bool; t_obs: (A, K) time of the latest observation [s];
+    resamples: (A, K) int count of resampling events."""
+
+    qx: NDArray[np.float32]
+    qy: NDArray[np.float32]
+    w: NDArray[np.float32]
+    initialized: NDArray[np.bool_]
+    t_obs: NDArray[np.float64]
+    resamples: NDArray[np.int64]
+
+
+def isotropic_gaussian_2d(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> tuple[NDArray, NDArray]:
+    """Two independent N(0, sigma^2) float32 arrays of ``shape`` by the Box-Muller transform.
+
+    Box-Muller yields an exact 2-D isotropic Gaussian from two uniforms and, vectorised in float32,
+    is about 3x faster here than the generator's own ziggurat ``standard_normal``.
+    """
+    u = rng.random((2, *shape), dtype=np.float32)
+    r = np.log1p(-u[0])  # 1 - u in (0, 1]: never log(0)
+    r *= np.float32(-2.0 * sigma * sigma)
+    np.sqrt(r, out=r)
+    phi = u[1]
+    phi *= np.float32(2.0 * np.pi)
+    return r * np.cos(phi), r * np.sin(phi, out=phi)
+
+
+class ParticleBelief(Estimator):
+    """Particle filter per neighbour; see the module docstring for the model choices."""
+
+    name = "bayesian"
+
+    def __init__(
+        self,
+        noise: RangeBearingNoise,
+        n_particles: int = DEFAULT_PARTICLES,
+        walk_sigma: float = DEFAULT_WALK_SIGMA,
+        resample_threshold: float = 0.5,
+        resampling: str = "systematic",
+        max_obs_age: float | None = None,
+    ) -> None:
+        super().__init__(max_obs_age)
+        if int(n_particles) < 1:
+            raise ValueError(f"particles must be >= 1, got {n_particles}")
+        if not walk_sigma >= 0:
+            raise ValueError(f"walk_sigma must be >= 0 m/sqrt(s), got {walk_sigma}")
+        if not 0.0 <= resample_threshold <= 1.0:
+            raise ValueError(f"resample_threshold must be in [0, 1], got {resample_threshold}")
+        if resampling not in SCHEMES:
+            raise ValueError(f"resampling must be one of {sorted(SCHEMES)}, got {resampling!r}")
+        self.noise = noise
+        self.n_particles = int(n_particles)
+        self.walk_sigma = float(walk_sigma)
+        self.resample_threshold = float(resample_threshold)
+        self.resampling = resampling
+        self._resample = SCHEMES[resampling]
+
+    def init_state(self, n_agents: int, n_slots: int) -> ParticleState:
+        shape = (n_agents, n_slots, self.n_particles)
+        return ParticleState(
+            qx=np.zeros(shape, np.float32),
+            qy=np.zeros(shape, np.float32),
+            w=np.full(shape, 1.0 / self.n_particles, np.float32),
+            initialized=np.zeros((n_agents, n_slots), bool),
+            t_obs=np.full((n_agents, n_slots), -np.inf),
+            resamples=np.zeros((n_agents, n_slots), np.int64),
+        )
+
+    def predict(self, state: ParticleState, dt: float, rng: np.random.Generator) -> None:
+        if dt <= 0 or self.walk_sigma == 0:
+            return
+        nx, ny = isotropic_gaussian_2d(rng, state.qx.shape, self.walk_sigma * np.sqrt(dt))
+        state.qx += nx
+        state.qy += ny
+
+    def _update(self, state: ParticleState, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None:
+        first = ~state.initialized[obs.agent, obs.slot]
+        if first.any():
+            self._initialise(state, obs.agent[first], obs.slot[first], obs.z[first], odom, rng)
+        seen = ~first
+        if seen.any():
+            self._reweight(state, obs.agent[seen], obs.slot[seen], obs.z[seen], odom, rng)
+
+    def _initialise(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
+        m, p = len(a), self.n_particles
+        draws = z[:, None, :] + self.noise.sample(rng, (m, p))
+        e = np.abs(draws[..., 0])
+        qx, qy = relative_to_odom(e * np.cos(draws[..., 1]), e * np.sin(draws[..., 1]), odom[a])
+        state.qx[a, k] = qx
+        state.qy[a, k] = qy
+        state.w[a, k] = 1.0 / p
+        state.initialized[a, k] = True
+
+    def _reweight(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
+        qx, qy = state.qx[a, k].astype(np.float64), state.qy[a, k].astype(np.float64)  # (M, P)
+        px, py = odom_to_relative(qx, qy, odom[a])
+        logl = self.noise.log_likelihood(z[:, None, :], np.hypot(px, py), np.arctan2(py, px))
+        logw = np.log(np.maximum(state.w[a, k].astype(np.float64), 1e-300)) + logl
+        logw -= logw.max(axis=1, keepdims=True)
+        w = np.exp(logw)
+        w /= w.sum(axis=1, keepdims=True)
+        low = effective_sample_size(w) < self.resample_threshold * self.n_particles
+        if low.any():
+            idx = self._resample(w[low], rng)
+            rows = np.arange(idx.shape[0])[:, None]
+            qx[low] = qx[low][rows, idx]
+            qy[low] = qy[low][rows, idx]
+            w[low] = 1.0 / self.n_particles
+            state.resamples[a[low], k[low]] += 1
+            state.qx[a, k] = qx
+            state.qy[a, k] = qy
+        state.w[a, k] = w
+
+    def _local_unit(self, state: ParticleState, odom: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, each (A, K)."""
+        o = odom.astype(np.float32)
+        dx = state.qx - o[:, 0, None, None]
+        dy = state.qy - o[:, 1, None, None]
+        inv = dx * dx
+        inv += dy * dy
+        np.maximum(inv, np.float32(1e-18), out=inv)
+        np.sqrt(inv, out=inv)
+        np.divide(np.float32(1.0), inv, out=inv)
+        w = state.w
+        mdx = np.einsum("akp,akp->ak", w, dx)
+        mdy = np.einsum("akp,akp->ak", w, dy)
+        dx *= inv
+        dy *= inv
+        ux = np.einsum("akp,akp->ak", w, dx)
+        uy = np.einsum("akp,akp->ak", w, dy)
+        return mdx, mdy, ux, uy
+
+    def moments(self, state: ParticleState, odom: NDArray, t: float) -> Moments:
+        mdx, mdy, ux, uy = self._local_unit(state, odom)
+        th = odom[:, 2, None]
+        px, py = to_local(mdx.astype(np.float64), mdy.astype(np.float64), th)
+        cos_a, sin_a = to_local(ux.astype(np.float64), uy.astype(np.float64), th)
+        return Moments(px=px, py=py, cos_a=cos_a, sin_a=sin_a, valid=self.fresh(state, t) & state.initialized)
+
+    def summary(self, state: ParticleState, odom: NDArray, t: float) -> BeliefSummary:
+        px, py = odom_to_relative(state.qx.astype(np.float64), state.qy.astype(np.float64), odom)
+        w = state.w.astype(np.float64)
+        mean = np.stack([np.einsum("akp,akp->ak", w, px), np.einsum("akp,akp->ak", w, py)], axis=-1)
+        d = np.stack([px, py], axis=-1) - mean[:, :, None, :]
+        cov = np.einsum("akp,akpi,akpj->akij", w, d, d)
+        return BeliefSummary(
+            mean=mean, cov=cov, ess=effective_sample_size(w), valid=self.fresh(state, t) & state.initialized
+        )

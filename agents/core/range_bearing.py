@@ -1,0 +1,125 @@
+"""The range-and-bearing observation model (Eq. 2) and its Gaussian noise ``pdf_z`` (Eq. 12).
+
+An observation of neighbour j by robot i is ``z_ij = [range e_ij [m], bearing alpha_ij [rad]]``,
+the bearing measured in robot i's frame (0 = straight ahead, counter-clockwise positive),
+wrapped to (-pi, pi].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .geometry import to_local, wrap_angle
+
+# The covariance the paper measured on the EPFL range-and-bearing board (Fig. 5), [m^2, m rad; m rad, rad^2].
+PAPER_MEASURED_COVARIANCE = ((0.0221, -0.0011), (-0.0011, 0.0196))
+
+
+def range_bearing(pose_i: NDArray, pose_j: NDArray) -> tuple[NDArray, NDArray]:
+    """Noise-free range [m] and bearing [rad] of robot j seen from robot i (Eq. 2 without eps_z).
+
+    pose_i, pose_j: (..., 3) broadcastable -> (e, alpha), each (...).
+    """
+    dx = pose_j[..., 0] - pose_i[..., 0]
+    dy = pose_j[..., 1] - pose_i[..., 1]
+    e = np.hypot(dx, dy)
+    alpha = wrap_angle(np.arctan2(dy, dx) - pose_i[..., 2])
+    return e, alpha
+
+
+def relative_position(pose_i: NDArray, pose_j: NDArray) -> tuple[NDArray, NDArray]:
+    """Position of robot j in robot i's frame, ``p = e [cos a, sin a]`` [m]; shapes as :func:`range_bearing`."""
+    return to_local(pose_j[..., 0] - pose_i[..., 0], pose_j[..., 1] - pose_i[..., 1], pose_i[..., 2])
+
+
+def check_finite_observation(z: NDArray, what: str = "observation") -> None:
+    """Reject NaN/inf or negative ranges at the core's boundary with a clear error.
+
+    z: (..., 2) of [range [m], bearing [rad]].
+    """
+    z = np.asarray(z)
+    if z.shape[-1:] != (2,):
+        raise ValueError(f"{what}: expected [..., 2] = [range, bearing], got shape {z.shape}")
+    if not np.all(np.isfinite(z)):
+        bad = np.argwhere(~np.isfinite(z))[0]
+        raise ValueError(f"{what}: non-finite value {z[tuple(bad)]!r} at index {tuple(int(b) for b in bad)}")
+    if np.any(z[..., 0] < 0):
+        bad = np.argwhere(z[..., 0] < 0)[0]
+        raise ValueError(f"{what}: negative range {z[(*bad, 0)]!r} m at index {tuple(int(b) for b in bad)}")
+
+
+@dataclass(frozen=True)
+class RangeBearingNoise:
+    """Zero-mean Gaussian noise on [range, bearing] with a full 2x2 covariance ``Sigma`` [m^2, m rad; m rad, rad^2].
+
+    Build it with :meth:`diagonal` (``sigma_range`` [m], ``sigma_bearing`` [rad]) or :meth:`full`.
+    """
+
+    covariance: tuple[tuple[float, float], tuple[float, float]]
+    _chol: NDArray = field(init=False, repr=False, compare=False)
+    _inv: NDArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        cov = np.asarray(self.covariance, dtype=np.float64)
+        if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+            raise ValueError(f"noise covariance must be a finite 2x2 matrix, got {self.covariance!r}")
+        if not np.allclose(cov, cov.T):
+            raise ValueError(f"noise covariance must be symmetric, got {self.covariance!r}")
+        if np.any(np.linalg.eigvalsh(cov) <= 0):
+            raise ValueError(f"noise covariance must be positive definite, got {self.covariance!r}")
+        object.__setattr__(self, "_chol", np.linalg.cholesky(cov))
+        object.__setattr__(self, "_inv", np.linalg.inv(cov))
+
+    @classmethod
+    def diagonal(cls, sigma_range: float, sigma_bearing: float) -> "RangeBearingNoise":
+        if not (sigma_range > 0 and sigma_bearing > 0):
+            raise ValueError(f"sigma_range and sigma_bearing must be > 0, got {sigma_range}, {sigma_bearing}")
+        return cls(((sigma_range**2, 0.0), (0.0, sigma_bearing**2)))
+
+    @classmethod
+    def full(cls, covariance: ArrayLike) -> "RangeBearingNoise":
+        c = np.asarray(covariance, dtype=np.float64)
+        return cls(((float(c[0, 0]), float(c[0, 1])), (float(c[1, 0]), float(c[1, 1]))))
+
+    @property
+    def sigma_range(self) -> float:
+        return float(np.sqrt(self.covariance[0][0]))
+
+    @property
+    def sigma_bearing(self) -> float:
+        return float(np.sqrt(self.covariance[1][1]))
+
+    @property
+    def chol(self) -> NDArray:
+        """Lower Cholesky factor L, ``L @ L.T == covariance``; (2, 2)."""
+        return self._chol
+
+    def sample(self, rng: np.random.Generator, shape: tuple[int, ...]) -> NDArray:
+        """Draw noise ``eps_z``: (*shape, 2) of [range [m], bearing [rad]]."""
+        n = rng.standard_normal((*shape, 2))
+        return n @ self._chol.T
+
+    def observe(self, e: NDArray, alpha: NDArray, rng: np.random.Generator) -> NDArray:
+        """Noisy observation (Eq. 2) of true range ``e`` and bearing ``alpha`` (same shape S) -> (*S, 2).
+
+        The bearing is wrapped to (-pi, pi]. The range is kept as measured, except that a negative
+        draw is reflected to its absolute value: a range sensor never reports a negative distance.
+        """
+        eps = self.sample(rng, np.shape(e))
+        z = np.empty_like(eps)
+        z[..., 0] = np.abs(e + eps[..., 0])
+        z[..., 1] = wrap_angle(alpha + eps[..., 1])
+        return z
+
+    def log_likelihood(self, z: NDArray, e: NDArray, alpha: NDArray) -> NDArray:
+        """``log pdf_z(z - x)`` up to a constant (Eq. 12), the bearing difference wrapped.
+
+        z: (..., 2) broadcast against particle ranges/bearings ``e``, ``alpha`` (...) -> (...).
+        """
+        de = z[..., 0] - e
+        da = wrap_angle(z[..., 1] - alpha)
+        a, b, d = self._inv[0, 0], self._inv[0, 1], self._inv[1, 1]
+        return -0.5 * (a * de * de + 2.0 * b * de * da + d * da * da)

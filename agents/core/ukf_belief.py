@@ -1,0 +1,146 @@
+"""Beyond the paper: an unscented Kalman filter per neighbour, a cheap Bayesian alternative.
+
+The state is the neighbour's position in the robot's odometry frame (as in
+:mod:`agents.core.particle_belief`): the same random walk ``Sigma_m = walk_sigma^2 dt I``
+for prediction, the same range-and-bearing measurement with ``Sigma_z`` for the update.
+Sigma-point weights come from filterpy's ``MerweScaledSigmaPoints``; the filter itself is written
+out here, vectorised over every (agent, neighbour) pair, because filterpy's
+``UnscentedKalmanFilter`` is one Python object per filter (a test checks that both give the
+same update). Unlike filterpy, the update draws its sigma points from the *predicted* covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints
+from numpy.typing import NDArray
+
+from .belief import BeliefSummary, Moments, Observations, odom_to_relative, polar_jacobian_cov, relative_to_odom
+from .estimator import Estimator
+from .geometry import to_local, wrap_angle
+from .particle_belief import DEFAULT_WALK_SIGMA
+from .range_bearing import RangeBearingNoise
+
+
+@dataclass
+class UKFState:
+    """mean: (A, K, 2) odometry-frame position [m]; cov: (A, K, 2, 2) [m^2]; initialized, t_obs: (A, K)."""
+
+    mean: NDArray
+    cov: NDArray
+    initialized: NDArray[np.bool_]
+    t_obs: NDArray
+
+
+class UnscentedBelief(Estimator):
+    """UKF per neighbour. ``alpha, beta, kappa``: Van der Merwe's scaled sigma-point parameters."""
+
+    name = "ukf"
+
+    def __init__(
+        self,
+        noise: RangeBearingNoise,
+        walk_sigma: float = DEFAULT_WALK_SIGMA,
+        alpha: float = 1.0,
+        beta: float = 2.0,
+        kappa: float = 1.0,
+        max_obs_age: float | None = None,
+    ) -> None:
+        super().__init__(max_obs_age)
+        if not walk_sigma >= 0:
+            raise ValueError(f"walk_sigma must be >= 0 m/sqrt(s), got {walk_sigma}")
+        points = MerweScaledSigmaPoints(2, alpha=alpha, beta=beta, kappa=kappa)
+        self.noise = noise
+        self.walk_sigma = float(walk_sigma)
+        self.wm = np.asarray(points.Wm, dtype=np.float64)  # (5,)
+        self.wc = np.asarray(points.Wc, dtype=np.float64)
+        lam = alpha**2 * (2 + kappa) - 2
+        self.spread = float(np.sqrt(2 + lam))
+        self.r = np.asarray(noise.covariance, dtype=np.float64)
+
+    def init_state(self, n_agents: int, n_slots: int) -> UKFState:
+        return UKFState(
+            mean=np.zeros((n_agents, n_slots, 2)),
+            cov=np.tile(np.eye(2), (n_agents, n_slots, 1, 1)),
+            initialized=np.zeros((n_agents, n_slots), bool),
+            t_obs=np.full((n_agents, n_slots), -np.inf),
+        )
+
+    def predict(self, state: UKFState, dt: float, rng: np.random.Generator) -> None:
+        if dt > 0:
+            q = self.walk_sigma**2 * dt
+            state.cov[..., 0, 0] += q
+            state.cov[..., 1, 1] += q
+
+    def sigma_points(self, mean: NDArray, cov: NDArray) -> NDArray:
+        """(..., 2), (..., 2, 2) -> (..., 5, 2): the mean, then mean +/- spread * columns of chol(cov)."""
+        chol = np.linalg.cholesky(0.5 * (cov + np.swapaxes(cov, -1, -2)) + 1e-12 * np.eye(2))
+        cols = self.spread * np.swapaxes(chol, -1, -2)  # (..., 2, 2): row k = column k of L
+        return np.concatenate([mean[..., None, :], mean[..., None, :] + cols, mean[..., None, :] - cols], axis=-2)
+
+    def _measure(self, x: NDArray, odom: NDArray) -> NDArray:
+        """Sigma points (M, 5, 2) in the odometry frame -> predicted [range, bearing] (M, 5, 2)."""
+        px, py = odom_to_relative(x[..., 0], x[..., 1], odom)
+        return np.stack([np.hypot(px, py), np.arctan2(py, px)], axis=-1)
+
+    def _update(self, state: UKFState, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None:
+        first = ~state.initialized[obs.agent, obs.slot]
+        if first.any():
+            a, k, z = obs.agent[first], obs.slot[first], obs.z[first]
+            qx, qy = relative_to_odom(z[:, 0] * np.cos(z[:, 1]), z[:, 0] * np.sin(z[:, 1]), odom[a])
+            state.mean[a, k] = np.stack([qx, qy], axis=-1)
+            th = odom[a, 2]
+            rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
+            state.cov[a, k] = rot @ polar_jacobian_cov(z, self.r) @ np.swapaxes(rot, -1, -2)
+            state.initialized[a, k] = True
+        seen = ~first
+        if not seen.any():
+            return
+        a, k, z = obs.agent[seen], obs.slot[seen], obs.z[seen]
+        mean, cov = state.mean[a, k], state.cov[a, k]
+        x = self.sigma_points(mean, cov)
+        zs = self._measure(x, odom[a])
+        zhat = np.stack(
+            [
+                zs[..., 0] @ self.wm,
+                np.arctan2(np.sin(zs[..., 1]) @ self.wm, np.cos(zs[..., 1]) @ self.wm),
+            ],
+            axis=-1,
+        )
+        dz = zs - zhat[:, None, :]
+        dz[..., 1] = wrap_angle(dz[..., 1])
+        dx = x - mean[:, None, :]
+        s = np.einsum("n,mni,mnj->mij", self.wc, dz, dz) + self.r
+        pxz = np.einsum("n,mni,mnj->mij", self.wc, dx, dz)
+        gain = pxz @ np.linalg.inv(s)
+        y = z - zhat
+        y[:, 1] = wrap_angle(y[:, 1])
+        state.mean[a, k] = mean + np.einsum("mij,mj->mi", gain, y)
+        new_cov = cov - gain @ s @ np.swapaxes(gain, -1, -2)
+        state.cov[a, k] = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+
+    def moments(self, state: UKFState, odom: NDArray, t: float) -> Moments:
+        th = odom[:, 2, None]
+        px, py = to_local(state.mean[..., 0] - odom[:, 0, None], state.mean[..., 1] - odom[:, 1, None], th)
+        x = self.sigma_points(state.mean, state.cov)  # (A, K, 5, 2)
+        sx, sy = odom_to_relative(x[..., 0], x[..., 1], odom)
+        inv = 1.0 / np.maximum(np.hypot(sx, sy), 1e-12)
+        return Moments(
+            px=px,
+            py=py,
+            cos_a=(sx * inv) @ self.wm,
+            sin_a=(sy * inv) @ self.wm,
+            valid=self.fresh(state, t) & state.initialized,
+        )
+
+    def summary(self, state: UKFState, odom: NDArray, t: float) -> BeliefSummary:
+        px, py = odom_to_relative(state.mean[..., 0], state.mean[..., 1], odom)
+        th = odom[:, 2]
+        c, s = np.cos(th)[:, None, None, None], np.sin(th)[:, None, None, None]
+        rot = np.concatenate([np.concatenate([c, s], -1), np.concatenate([-s, c], -1)], -2)  # R(-theta), (A,1,2,2)
+        cov = rot @ state.cov @ np.swapaxes(rot, -1, -2)
+        return BeliefSummary(
+            mean=np.stack([px, py], -1), cov=cov, ess=np.ones(px.shape), valid=self.fresh(state, t) & state.initialized
+        )

@@ -1,0 +1,1 @@
+"""The wire contract: message Structs, key expressions and codecs."""

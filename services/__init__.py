@@ -1,0 +1,1 @@
+"""Services: the experiment engine, the simulator, gateways, recorder and the `swarm` CLI."""
