@@ -19,7 +19,7 @@ the memory traffic of the per-step pass, which dominates the cost of a thousand-
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,21 +46,41 @@ class ParticleState:
     initialized: NDArray[np.bool_]
     t_obs: NDArray[np.float64]
     resamples: NDArray[np.int64]
+    _scratch: dict[int, NDArray[np.float32]] = field(default_factory=dict, repr=False)
+
+    def scratch(self, key: int, shape: tuple[int, ...]) -> NDArray[np.float32]:
+        """A float32 work buffer kept across steps (contents undefined)."""
+        buf = self._scratch.get(key)
+        if buf is None or buf.shape != shape:
+            buf = self._scratch[key] = np.empty(shape, np.float32)
+        return buf
 
 
-def isotropic_gaussian_2d(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> tuple[NDArray, NDArray]:
+def isotropic_gaussian_2d(
+    rng: np.random.Generator, shape: tuple[int, ...], sigma: float, out: NDArray[np.float32] | None = None
+) -> tuple[NDArray, NDArray]:
     """Two independent N(0, sigma^2) float32 arrays of ``shape`` by the Box-Muller transform.
 
     Box-Muller yields an exact 2-D isotropic Gaussian from two uniforms and, vectorised in float32,
-    is about 3x faster here than the generator's own ziggurat ``standard_normal``.
+    is about 3x faster here than the generator's own ziggurat ``standard_normal``. ``out``, a
+    (2, *shape) float32 buffer, is filled and returned as its two halves (no allocation: fresh
+    multi-megabyte arrays each step cost page faults that double the step time).
     """
-    u = rng.random((2, *shape), dtype=np.float32)
-    r = np.log1p(-u[0])  # 1 - u in (0, 1]: never log(0)
+    if out is None:
+        out = np.empty((2, *shape), np.float32)
+    rng.random(dtype=np.float32, out=out)
+    r, phi = out[0], out[1]
+    np.negative(r, out=r)
+    np.log1p(r, out=r)  # log(1 - u), 1 - u in (0, 1]: never log(0)
     r *= np.float32(-2.0 * sigma * sigma)
     np.sqrt(r, out=r)
-    phi = u[1]
     phi *= np.float32(2.0 * np.pi)
-    return r * np.cos(phi), r * np.sin(phi, out=phi)
+    s = np.sin(phi)
+    np.cos(phi, out=phi)
+    phi *= r
+    s *= r
+    r[...] = s
+    return phi, r
 
 
 class ParticleBelief(Estimator):
@@ -107,7 +127,8 @@ class ParticleBelief(Estimator):
     def predict(self, state: ParticleState, dt: float, rng: np.random.Generator) -> None:
         if dt <= 0 or self.walk_sigma == 0:
             return
-        nx, ny = isotropic_gaussian_2d(rng, state.qx.shape, self.walk_sigma * np.sqrt(dt))
+        buf = state.scratch(0, (2, *state.qx.shape))
+        nx, ny = isotropic_gaussian_2d(rng, state.qx.shape, self.walk_sigma * np.sqrt(dt), out=buf)
         state.qx += nx
         state.qy += ny
 
@@ -152,20 +173,23 @@ class ParticleBelief(Estimator):
     def _local_unit(self, state: ParticleState, odom: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, each (A, K)."""
         o = odom.astype(np.float32)
-        dx = state.qx - o[:, 0, None, None]
-        dy = state.qy - o[:, 1, None, None]
-        inv = dx * dx
-        inv += dy * dy
+        buf = state.scratch(1, (4, *state.qx.shape))
+        dx, dy, inv, tmp = buf[0], buf[1], buf[2], buf[3]
+        np.subtract(state.qx, o[:, 0, None, None], out=dx)
+        np.subtract(state.qy, o[:, 1, None, None], out=dy)
+        np.multiply(dx, dx, out=inv)
+        np.multiply(dy, dy, out=tmp)
+        inv += tmp  # np.hypot is exact but not vectorised for float32: 3x slower than this
         np.maximum(inv, np.float32(1e-18), out=inv)
         np.sqrt(inv, out=inv)
         np.divide(np.float32(1.0), inv, out=inv)
         w = state.w
         mdx = np.einsum("akp,akp->ak", w, dx)
         mdy = np.einsum("akp,akp->ak", w, dy)
-        dx *= inv
-        dy *= inv
-        ux = np.einsum("akp,akp->ak", w, dx)
-        uy = np.einsum("akp,akp->ak", w, dy)
+        np.multiply(dx, inv, out=tmp)
+        ux = np.einsum("akp,akp->ak", w, tmp)
+        np.multiply(dy, inv, out=tmp)
+        uy = np.einsum("akp,akp->ak", w, tmp)
         return mdx, mdy, ux, uy
 
     def moments(self, state: ParticleState, odom: NDArray, t: float) -> Moments:

@@ -117,9 +117,18 @@ class RangeBearingNoise:
     def log_likelihood(self, z: NDArray, e: NDArray, alpha: NDArray) -> NDArray:
         """``log pdf_z(z - x)`` up to a constant (Eq. 12), the bearing difference wrapped.
 
+        The sensor reports ``|e + eps_e|`` (see :meth:`observe`), so the range likelihood is the folded
+        normal: the reading ``z_e`` came either from ``e + eps_e = z_e`` or from ``e + eps_e = -z_e``.
+        Far from the robot the second branch vanishes; near it (after a rendezvous, with the paper's
+        0.5 m range noise) it removes the outward bias a plain Gaussian likelihood would have.
+
         z: (..., 2) broadcast against particle ranges/bearings ``e``, ``alpha`` (...) -> (...).
         """
-        de = z[..., 0] - e
         da = wrap_angle(z[..., 1] - alpha)
+        direct = self._quadratic(z[..., 0] - e, da)
+        folded = self._quadratic(-z[..., 0] - e, da)
+        return np.logaddexp(direct, folded)
+
+    def _quadratic(self, de: NDArray, da: NDArray) -> NDArray:
         a, b, d = self._inv[0, 0], self._inv[0, 1], self._inv[1, 1]
         return -0.5 * (a * de * de + 2.0 * b * de * da + d * da * da)

@@ -7,6 +7,16 @@ Sigma-point weights come from filterpy's ``MerweScaledSigmaPoints``; the filter 
 out here, vectorised over every (agent, neighbour) pair, because filterpy's
 ``UnscentedKalmanFilter`` is one Python object per filter (a test checks that both give the
 same update). Unlike filterpy, the update draws its sigma points from the *predicted* covariance.
+
+Two measurement updates:
+
+- ``"polar"``: the textbook UKF, sigma points of the state pushed through ``h(x) = (range, bearing)``.
+  It breaks down when the neighbour is close compared with the state's spread (sigma points on
+  both sides of the robot give meaningless bearing means and wild updates); after a rendezvous
+  that is the usual case.
+- ``"cartesian"`` (default): sigma points of the *measurement noise* convert the reading into a
+  relative position with its covariance (an unscented converted measurement); the measurement
+  is then linear in the state and the update is an exact Kalman update. It stays sane at any range.
 """
 
 from __future__ import annotations
@@ -17,7 +27,7 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints
 from numpy.typing import NDArray
 
-from .belief import BeliefSummary, Moments, Observations, odom_to_relative, polar_jacobian_cov, relative_to_odom
+from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
 from .estimator import Estimator
 from .geometry import to_local, wrap_angle
 from .particle_belief import DEFAULT_WALK_SIGMA
@@ -46,9 +56,13 @@ class UnscentedBelief(Estimator):
         alpha: float = 1.0,
         beta: float = 2.0,
         kappa: float = 1.0,
+        measurement: str = "cartesian",
         max_obs_age: float | None = None,
     ) -> None:
         super().__init__(max_obs_age)
+        if measurement not in ("cartesian", "polar"):
+            raise ValueError(f"ukf measurement must be 'cartesian' or 'polar', not {measurement!r}")
+        self.measurement = measurement
         if not walk_sigma >= 0:
             raise ValueError(f"walk_sigma must be >= 0 m/sqrt(s), got {walk_sigma}")
         points = MerweScaledSigmaPoints(2, alpha=alpha, beta=beta, kappa=kappa)
@@ -80,6 +94,17 @@ class UnscentedBelief(Estimator):
         cols = self.spread * np.swapaxes(chol, -1, -2)  # (..., 2, 2): row k = column k of L
         return np.concatenate([mean[..., None, :], mean[..., None, :] + cols, mean[..., None, :] - cols], axis=-2)
 
+    def _converted(self, z: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
+        """Readings z (M, 2) -> odometry-frame position (M, 2) and covariance (M, 2, 2), by the unscented
+        transform of ``N(z, Sigma_z)`` through ``(e, a) -> e [cos a, sin a]``."""
+        zs = self.sigma_points(z, np.broadcast_to(self.r, z.shape[:-1] + (2, 2)))  # (M, 5, 2)
+        px, py = zs[..., 0] * np.cos(zs[..., 1]), zs[..., 0] * np.sin(zs[..., 1])
+        qx, qy = relative_to_odom(px, py, odom)
+        q = np.stack([qx, qy], axis=-1)
+        mean = np.einsum("n,mni->mi", self.wm, q)
+        d = q - mean[:, None, :]
+        return mean, np.einsum("n,mni,mnj->mij", self.wc, d, d)
+
     def _measure(self, x: NDArray, odom: NDArray) -> NDArray:
         """Sigma points (M, 5, 2) in the odometry frame -> predicted [range, bearing] (M, 5, 2)."""
         px, py = odom_to_relative(x[..., 0], x[..., 1], odom)
@@ -89,16 +114,21 @@ class UnscentedBelief(Estimator):
         first = ~state.initialized[obs.agent, obs.slot]
         if first.any():
             a, k, z = obs.agent[first], obs.slot[first], obs.z[first]
-            qx, qy = relative_to_odom(z[:, 0] * np.cos(z[:, 1]), z[:, 0] * np.sin(z[:, 1]), odom[a])
-            state.mean[a, k] = np.stack([qx, qy], axis=-1)
-            th = odom[a, 2]
-            rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
-            state.cov[a, k] = rot @ polar_jacobian_cov(z, self.r) @ np.swapaxes(rot, -1, -2)
+            state.mean[a, k], state.cov[a, k] = self._converted(z, odom[a])
             state.initialized[a, k] = True
         seen = ~first
         if not seen.any():
             return
         a, k, z = obs.agent[seen], obs.slot[seen], obs.z[seen]
+        if self.measurement == "cartesian":
+            mean, cov = state.mean[a, k], state.cov[a, k]
+            zq, rq = self._converted(z, odom[a])
+            s = cov + rq
+            gain = cov @ np.linalg.inv(s)
+            state.mean[a, k] = mean + np.einsum("mij,mj->mi", gain, zq - mean)
+            new_cov = cov - gain @ cov
+            state.cov[a, k] = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+            return
         mean, cov = state.mean[a, k], state.cov[a, k]
         x = self.sigma_points(mean, cov)
         zs = self._measure(x, odom[a])
