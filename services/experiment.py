@@ -1,0 +1,182 @@
+"""The Monte Carlo experiment engine: R runs of every selected controller, vectorised.
+
+Runs are processed in blocks of ``block_runs`` worlds; one block is one batch through the same
+:class:`agents.core.agent_step.AgentCore` a robot process uses (batch = runs x robots). Blocks
+are independent tasks, spread over worker processes.
+
+Determinism: every block draws from generators seeded by ``SeedSequence(seed, spawn_key=...)``:
+``(block, 0)`` for the initial poses and observation phases (shared by every controller, so the
+controllers are compared on the same worlds), ``(block, 1 + c, 0)`` for controller c's sensing
+noise and ``(block, 1 + c, 1)`` for its agents' filters. The numbers depend on the seed, the
+scenario and ``block_runs`` only, not on the number of worker processes or on which other
+controllers run beside.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.core.agent_step import CONTROLLERS, AgentCore
+from agents.core.world import World, pairwise_rmse
+
+from .scenario import Scenario
+
+DEFAULT_BLOCK_RUNS = 25
+SUMMARY_TIMES = (10.0, 20.0, 30.0, 60.0)
+CONVERGED_RMSE = 0.2  # [m]
+
+
+def block_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """(world init, sensing noise, agent filters) generators of one block and controller."""
+    c = 1 + CONTROLLERS.index(controller)
+    mk = lambda *key: np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))  # noqa: E731
+    return mk(block, 0), mk(block, c, 0), mk(block, c, 1)
+
+
+@dataclass
+class BlockResult:
+    """rmse: (runs, T + 1) [m]; trajectory: (T + 1, N, 3) of the block's first run, or None."""
+
+    block: int
+    controller: str
+    rmse: NDArray
+    trajectory: NDArray | None
+    seconds: float
+
+
+def run_block(scn: Scenario, block: int, n_runs: int, controller: str, keep_trajectory: bool) -> BlockResult:
+    """Simulate ``n_runs`` worlds of one block with one controller for the scenario's duration."""
+    t0 = time.perf_counter()
+    rng_init, rng_world, rng_agent = block_generators(scn.seed, block, controller)
+    wcfg = scn.world_config()
+    world = World(wcfg, n_runs, rng_init)
+    n = wcfg.n_robots
+    slot_valid = np.tile(world.slot_valid, (n_runs, 1))
+    distance = None
+    if scn.agent.law == "formation":
+        distance = np.tile(scn.formation_distances(world.slot_neighbor), (n_runs, 1))
+    agents = AgentCore(scn.agent_config(controller), slot_valid, distance)
+    steps = scn.steps
+    rmse = np.empty((n_runs, steps + 1))
+    rmse[:, 0] = pairwise_rmse(world.pose)
+    traj = np.empty((steps + 1, n, 3)) if keep_trajectory else None
+    if traj is not None:
+        traj[0] = world.pose[0]
+    for k in range(steps):
+        obs = world.sense(rng_world)
+        out = agents.step(world.t, world.odometry(), obs, rng_agent)
+        world.step(out.u, out.omega)
+        rmse[:, k + 1] = pairwise_rmse(world.pose)
+        if traj is not None:
+            traj[k + 1] = world.pose[0]
+    return BlockResult(block, controller, rmse, traj, time.perf_counter() - t0)
+
+
+def _run_block_task(args: tuple[Scenario, int, int, str, bool]) -> BlockResult:
+    return run_block(*args)
+
+
+@dataclass
+class ExperimentResult:
+    """times: (T + 1,) [s]; rmse[c]: (R, T + 1) [m]; trajectory[c]: (T + 1, N, 3) of run 0."""
+
+    scenario: Scenario
+    controllers: list[str]
+    times: NDArray
+    rmse: dict[str, NDArray]
+    trajectory: dict[str, NDArray] = field(default_factory=dict)
+    wall_seconds: float = 0.0
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
+    block_runs: int = DEFAULT_BLOCK_RUNS
+    jobs: int = 1
+
+    def particle_updates(self) -> int:
+        """Particle predictions made by the Bayesian agents: runs x robots x neighbours x particles x steps."""
+        if "bayesian" not in self.rmse:
+            return 0
+        adj = self.scenario.world_config().adjacency
+        assert adj is not None
+        pairs = int(adj.sum())
+        return self.scenario.runs * pairs * self.scenario.agent.particles * self.scenario.steps
+
+    def summary(self) -> list[dict[str, object]]:
+        """Per controller: mean RMSE at 10/20/30/60 s, time the mean curve first drops below 0.2 m,
+        median over runs of that time, and the fraction of runs below 0.2 m at the end."""
+        rows: list[dict[str, object]] = []
+        for c in self.controllers:
+            r = self.rmse[c]
+            mean = r.mean(axis=0)
+            row: dict[str, object] = {"controller": c, "runs": r.shape[0]}
+            for ts in SUMMARY_TIMES:
+                k = int(round(ts / self.scenario.world.dt))
+                row[f"rmse_{ts:g}s"] = float(mean[k]) if k < mean.size else float("nan")
+            row["t_mean_below_0.2m"] = _first_below(mean, self.times)
+            per_run = np.array([_first_below(x, self.times) for x in r])
+            reached = np.isfinite(per_run)
+            row["median_t_below_0.2m"] = float(np.median(per_run[reached])) if reached.mean() >= 0.5 else float("nan")
+            row["frac_below_0.2m_at_end"] = float((r[:, -1] < CONVERGED_RMSE).mean())
+            rows.append(row)
+        return rows
+
+
+def _first_below(curve: NDArray, times: NDArray, level: float = CONVERGED_RMSE) -> float:
+    below = np.flatnonzero(curve < level)
+    return float(times[below[0]]) if below.size else float("nan")
+
+
+def run_experiment(
+    scn: Scenario,
+    controllers: list[str] | None = None,
+    jobs: int | None = None,
+    block_runs: int = DEFAULT_BLOCK_RUNS,
+    progress: Callable[[int, int], None] | None = None,
+    keep_trajectory: bool = True,
+) -> ExperimentResult:
+    """Run ``scn.runs`` runs of each controller; ``progress(done_runs, total_runs)`` after each block."""
+    controllers = list(controllers or scn.controllers)
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
+    if block_runs < 1:
+        raise ValueError(f"block_runs must be >= 1, got {block_runs}")
+    scn.world_config()  # fail before starting workers
+    jobs = max(1, jobs if jobs is not None else (os.cpu_count() or 1))
+    blocks = [(b, min(block_runs, scn.runs - b * block_runs)) for b in range((scn.runs + block_runs - 1) // block_runs)]
+    # the particle filter dominates the cost: schedule its blocks first so the workers finish together
+    order = sorted(controllers, key=lambda c: c not in ("bayesian",))
+    tasks = [(scn, b, n, c, keep_trajectory and b == 0) for c in order for (b, n) in blocks]
+    total = scn.runs * len(controllers)
+    done = 0
+    results: list[BlockResult] = []
+    t0 = time.perf_counter()
+    if jobs == 1 or len(tasks) == 1:
+        for task in tasks:
+            results.append(_run_block_task(task))
+            done += task[2]
+            if progress:
+                progress(done, total)
+    else:
+        ctx = mp.get_context("spawn")  # fresh interpreters: no inherited state, same numbers as in-process
+        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as pool:
+            futures = {pool.submit(_run_block_task, t): t for t in tasks}
+            for fut in cf.as_completed(futures):
+                results.append(fut.result())
+                done += futures[fut][2]
+                if progress:
+                    progress(done, total)
+    wall = time.perf_counter() - t0
+    results.sort(key=lambda r: (r.controller, r.block))
+    rmse = {c: np.concatenate([r.rmse for r in results if r.controller == c]) for c in controllers}
+    traj = {r.controller: r.trajectory for r in results if r.trajectory is not None}
+    traj = {c: traj[c] for c in controllers if c in traj}
+    cpu = {c: sum(r.seconds for r in results if r.controller == c) for c in controllers}
+    times = np.arange(scn.steps + 1) * scn.world.dt
+    return ExperimentResult(scn, controllers, times, rmse, traj, wall, cpu, block_runs, jobs)  # type: ignore[arg-type]

@@ -1,0 +1,292 @@
+"""Scenario files: one TOML file describes a run (world, noise, agents) for every command.
+
+Decoded into msgspec Structs with ``forbid_unknown_fields=True``: a misspelt key or an invalid
+value fails with a message naming it (``scenario error: Object contains unknown field `robts` -
+at `$.world` ``). New fields get defaults; field types never change.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from agents.core.agent_step import CONTROLLERS, AgentConfig
+from agents.core.control_laws import Gains, square_offsets
+from agents.core.graphs import GraphError, complete, cycle, from_edges, range_limited
+from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
+from agents.core.range_bearing import PAPER_MEASURED_COVARIANCE, RangeBearingNoise
+from agents.core.world import WorldConfig
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Probability = Annotated[float, msgspec.Meta(ge=0, lt=1)]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run, with the offending key in the message."""
+
+
+class _Base(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    pass
+
+
+class WorldSection(_Base):
+    """The simulated world. Units: m, s, Hz, rad."""
+
+    robots: Annotated[int, msgspec.Meta(ge=2, le=10_000)] = 4
+    dt: Positive = 0.064
+    arena: Positive = 3.0
+    obs_rate: Positive = 0.5
+    max_range: Positive | None = None
+    drop_prob: Probability = 0.0
+    diameter: NonNegative = 0.0
+    # "khepera3": wheel speeds <= 0.3 m/s (speed-regulated Khepera III); "forward": clip u and omega;
+    # "none": the unbounded kinematic point of Eq. 8.
+    saturation: Literal["khepera3", "forward", "none"] = "khepera3"
+    max_speed: Positive = KHEPERA3_MAX_WHEEL_SPEED
+    max_turn_rate: Positive | None = None
+    axle: Positive = KHEPERA3_AXLE
+    graph: Literal["complete", "cycle", "directed-cycle", "range", "edges"] = "complete"
+    graph_range: Positive | None = None
+    edges: list[tuple[int, int]] | None = None
+    initial_poses: list[tuple[float, float, float]] | None = None
+
+
+class NoiseSection(_Base):
+    """Range-and-bearing noise: ``sigma_range`` [m], ``sigma_bearing`` [rad], or a full ``covariance``
+    [[m^2, m rad], [m rad, rad^2]] (overrides the sigmas), or ``measured = true`` for the paper's Fig. 5 matrix."""
+
+    sigma_range: Positive = 0.15
+    sigma_bearing: Positive = 0.14
+    covariance: tuple[tuple[float, float], tuple[float, float]] | None = None
+    measured: bool = False
+
+
+class AgentSection(_Base):
+    """The agents' estimator and control law."""
+
+    law: Literal["rendezvous", "formation", "pursuit"] = "rendezvous"
+    k_u: Positive = 0.5
+    k_omega: Positive = 2.0
+    particles: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = 512
+    walk_sigma: NonNegative = 0.1
+    resample_threshold: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.5
+    resampling: Literal["systematic", "stratified", "multinomial"] = "systematic"
+    # stop-and-go [s] (Remark 2); "default": 2 s for basic, none for the others; "none": never stop
+    max_obs_age: Positive | Literal["default", "none"] = "default"
+    formation_diagonal: Positive = 0.6
+    pursuit_beta: float = 0.5
+
+
+class Scenario(_Base):
+    """A whole run: ``swarm experiment --scenario FILE.toml`` and the simulator read this."""
+
+    name: str = "custom"
+    description: str = ""
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    runs: Annotated[int, msgspec.Meta(ge=1)] = 1000
+    duration: Positive = 60.0
+    controllers: list[Literal["basic", "motion", "bayesian", "ukf"]] = msgspec.field(
+        default_factory=lambda: ["basic", "motion", "bayesian"]
+    )
+    world: WorldSection = msgspec.field(default_factory=WorldSection)
+    noise: NoiseSection = msgspec.field(default_factory=NoiseSection)
+    agent: AgentSection = msgspec.field(default_factory=AgentSection)
+
+    # --- derived configuration for the core -------------------------------------------------
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.world.dt))
+
+    def noise_model(self) -> RangeBearingNoise:
+        n = self.noise
+        try:
+            if n.measured:
+                return RangeBearingNoise.full(PAPER_MEASURED_COVARIANCE)
+            if n.covariance is not None:
+                return RangeBearingNoise.full(n.covariance)
+            return RangeBearingNoise.diagonal(n.sigma_range, n.sigma_bearing)
+        except ValueError as exc:
+            raise ScenarioError(f"noise: {exc}") from None
+
+    def adjacency(self, initial_xy: np.ndarray | None = None) -> np.ndarray:
+        w = self.world
+        try:
+            if w.graph == "complete":
+                return complete(w.robots)
+            if w.graph == "cycle":
+                return cycle(w.robots)
+            if w.graph == "directed-cycle":
+                return cycle(w.robots, directed=True)
+            if w.graph == "edges":
+                if not w.edges:
+                    raise ScenarioError("world.edges: graph = 'edges' needs a list of [i, j] pairs")
+                return from_edges(w.robots, w.edges)
+            if w.graph_range is None:
+                raise ScenarioError("world.graph_range: graph = 'range' needs graph_range [m]")
+            if w.initial_poses is None:
+                raise ScenarioError("world.initial_poses: graph = 'range' is fixed from the initial poses; give them")
+            return range_limited(np.asarray(w.initial_poses)[:, :2], w.graph_range)
+        except GraphError as exc:
+            raise ScenarioError(f"world.graph: {exc}") from None
+
+    def saturation(self) -> Saturation:
+        w = self.world
+        turn = math.inf if w.max_turn_rate is None else w.max_turn_rate
+        mode = {"khepera3": "wheels", "forward": "forward", "none": "none"}[w.saturation]
+        return Saturation(mode=mode, max_speed=w.max_speed, max_turn_rate=turn, axle=w.axle)
+
+    def world_config(self) -> WorldConfig:
+        w = self.world
+        if w.initial_poses is not None and len(w.initial_poses) != w.robots:
+            raise ScenarioError(f"world.initial_poses: {len(w.initial_poses)} poses for {w.robots} robots")
+        try:
+            return WorldConfig(
+                noise=self.noise_model(),
+                n_robots=w.robots,
+                dt=w.dt,
+                arena=w.arena,
+                obs_rate=w.obs_rate,
+                max_range=math.inf if w.max_range is None else w.max_range,
+                drop_prob=w.drop_prob,
+                saturation=self.saturation(),
+                diameter=w.diameter,
+                adjacency=self.adjacency(),
+                initial_poses=None if w.initial_poses is None else np.asarray(w.initial_poses, dtype=float),
+                # cyclic pursuit runs on a directed ring on purpose
+                require_symmetric=w.graph != "directed-cycle",
+            )
+        except GraphError as exc:
+            raise ScenarioError(f"world.graph: {exc}") from None
+        except ValueError as exc:
+            raise ScenarioError(f"world: {exc}") from None
+
+    def agent_config(self, controller: str) -> AgentConfig:
+        a = self.agent
+        age: float | None | str = {"default": "default", "none": None}.get(a.max_obs_age, a.max_obs_age)  # type: ignore[arg-type]
+        return AgentConfig(
+            noise=self.noise_model(),
+            controller=controller,
+            law=a.law,
+            gains=Gains(a.k_u, a.k_omega),
+            particles=a.particles,
+            walk_sigma=a.walk_sigma,
+            resample_threshold=a.resample_threshold,
+            resampling=a.resampling,
+            max_obs_age=age,
+            pursuit_beta=a.pursuit_beta,
+        )
+
+    def formation_distances(self, slot_neighbor: np.ndarray) -> np.ndarray:
+        """(N, K) desired distances [m] to each neighbour slot: the regular polygon of ``formation_diagonal``."""
+        off = square_offsets(self.world.robots, self.agent.formation_diagonal)
+        n = self.world.robots
+        return np.linalg.norm(off[np.arange(n)[:, None]] - off[slot_neighbor], axis=-1)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; ScenarioError names the file and the key."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {p}: {exc.strerror}") from None
+    return decode_scenario(data, str(p))
+
+
+def decode_scenario(data: bytes | str, origin: str = "scenario") -> Scenario:
+    try:
+        scn = msgspec.toml.decode(data, type=Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise ScenarioError(f"{origin}: not valid TOML: {exc}") from None
+    unknown = [c for c in scn.controllers if c not in CONTROLLERS]
+    if unknown:
+        raise ScenarioError(f"{origin}: controllers: unknown {unknown}")
+    try:
+        scn.world_config()  # graph, poses and noise checks, with key names
+    except ScenarioError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from None
+    return scn
+
+
+def encode_scenario(scn: Scenario) -> str:
+    """TOML text of a scenario, every set field written out (a starting point for a file of one's own).
+
+    TOML has no null: fields left at None (meaning "not set") are omitted.
+    """
+    import tomli_w
+
+    def drop_none(v: object) -> object:
+        if isinstance(v, dict):
+            return {k: drop_none(x) for k, x in v.items() if x is not None}
+        if isinstance(v, list):
+            return [drop_none(x) for x in v]
+        return v
+
+    return tomli_w.dumps(drop_none(msgspec.to_builtins(scn)))  # type: ignore[arg-type]
+
+
+# The paper's experiments (PAPER.md). Fig. 6: kinematic simulator, 4 robots, 3 x 3 m, 0.5 Hz, 60 s.
+PROFILES: dict[str, Scenario] = {
+    "fig6b": Scenario(
+        name="fig6b",
+        description="Fig. 6b: sigma_range 0.5 m, sigma_bearing 0.14 rad",
+        noise=NoiseSection(sigma_range=0.5, sigma_bearing=0.14),
+    ),
+    "fig6c": Scenario(
+        name="fig6c",
+        description="Fig. 6c: sigma_range 0.15 m, sigma_bearing 1.0 rad",
+        noise=NoiseSection(sigma_range=0.15, sigma_bearing=1.0),
+    ),
+    "fig6a-sim": Scenario(
+        name="fig6a-sim",
+        description="Fig. 6a's setting in simulation: the board's measured covariance, 12 cm robots",
+        noise=NoiseSection(measured=True),
+        world=WorldSection(diameter=0.12),
+    ),
+    "fig3": Scenario(
+        name="fig3",
+        description="Fig. 3b: sigma_range 0.05 m, sigma_bearing 0.15 rad, an observation every 0.2 s",
+        controllers=["basic"],
+        noise=NoiseSection(sigma_range=0.05, sigma_bearing=0.15),
+        world=WorldSection(obs_rate=5.0),
+    ),
+    "fig4a": Scenario(
+        name="fig4a",
+        description="Fig. 4a: an observation every 10 s, Basic without stop-and-go",
+        controllers=["basic"],
+        noise=NoiseSection(sigma_range=0.05, sigma_bearing=0.15),
+        world=WorldSection(obs_rate=0.1),
+        agent=AgentSection(max_obs_age="none"),
+    ),
+    "fig4b": Scenario(
+        name="fig4b",
+        description="Fig. 4b: an observation every 10 s, Basic with stop-and-go at 2 s",
+        controllers=["basic"],
+        noise=NoiseSection(sigma_range=0.05, sigma_bearing=0.15),
+        world=WorldSection(obs_rate=0.1),
+        agent=AgentSection(max_obs_age=2.0),
+    ),
+    "square": Scenario(
+        name="square",
+        description="Fig. 7b: square formation with a 0.6 m diagonal (Bayesian, measured noise)",
+        controllers=["bayesian"],
+        noise=NoiseSection(measured=True),
+        agent=AgentSection(law="formation"),
+    ),
+    "pursuit": Scenario(
+        name="pursuit",
+        description="Fig. 7c: cyclic pursuit on a directed ring (Bayesian, measured noise)",
+        controllers=["bayesian"],
+        noise=NoiseSection(measured=True),
+        world=WorldSection(graph="directed-cycle"),
+        agent=AgentSection(law="pursuit"),
+    ),
+}
