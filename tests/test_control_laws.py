@@ -1,0 +1,53 @@
+import numpy as np
+
+from agents.core.belief import Moments
+from agents.core.control_laws import Gains, cyclic_pursuit, formation, rendezvous, square_offsets
+
+
+def _moments(points: list[tuple[float, float]], valid: list[bool] | None = None) -> Moments:
+    p = np.array(points, dtype=float)[None]
+    e = np.hypot(p[..., 0], p[..., 1])
+    v = np.ones(e.shape, bool) if valid is None else np.array(valid)[None]
+    return Moments(px=p[..., 0], py=p[..., 1], cos_a=p[..., 0] / e, sin_a=p[..., 1] / e, valid=v)
+
+
+def test_rendezvous_by_hand() -> None:
+    # neighbours at (1, 0) and (0, 2): u = 0.5 * (1 + 0) = 0.5, omega = 2 * (0 + 1) = 2
+    u, w = rendezvous(_moments([(1.0, 0.0), (0.0, 2.0)]), Gains())
+    np.testing.assert_allclose([u[0], w[0]], [0.5, 2.0])
+    # (3, 4): e cos a = 3, sin a = 0.8; (-1, -1): -1, -1/sqrt 2; gains 0.5 / 2
+    u, w = rendezvous(_moments([(3.0, 4.0), (-1.0, -1.0)]), Gains())
+    np.testing.assert_allclose([u[0], w[0]], [0.5 * 2.0, 2 * (0.8 - 1 / np.sqrt(2))])
+
+
+def test_invalid_slots_do_not_count_and_a_blind_robot_stops() -> None:
+    u, w = rendezvous(_moments([(3.0, 4.0), (-1.0, -1.0)], [True, False]), Gains(1.0, 1.0))
+    np.testing.assert_allclose([u[0], w[0]], [3.0, 0.8])
+    u, w = rendezvous(_moments([(3.0, 4.0)], [False]), Gains())
+    assert u[0] == 0.0 and w[0] == 0.0
+
+
+def test_formation_holds_at_the_desired_distance() -> None:
+    m = _moments([(0.6, 0.0), (0.0, 0.3)])
+    u, w = formation(m, np.array([[0.6, 0.3]]), Gains())
+    np.testing.assert_allclose([u[0], w[0]], [0.0, 0.0], atol=1e-15)
+    # too close to a neighbour straight ahead: back off, no turn
+    u, w = formation(_moments([(0.2, 0.0)]), np.array([[0.6]]), Gains())
+    np.testing.assert_allclose([u[0], w[0]], [0.5 * (0.2 - 0.6), 0.0], atol=1e-15)
+    # too close, neighbour on the left: turn right (away)
+    _, w = formation(_moments([(0.0, 0.2)]), np.array([[0.6]]), Gains())
+    assert w[0] < 0
+
+
+def test_cyclic_pursuit_bearing_offset() -> None:
+    beta = 0.5
+    m = _moments([(np.cos(beta), np.sin(beta))])  # target exactly at the offset bearing: no turn
+    u, w = cyclic_pursuit(m, Gains(), beta)
+    np.testing.assert_allclose([u[0], w[0]], [0.5 * np.cos(beta), 0.0], atol=1e-15)
+
+
+def test_square_offsets_have_the_diagonal() -> None:
+    off = square_offsets(4, 0.6)
+    d = np.linalg.norm(off[:, None] - off[None], axis=-1)
+    np.testing.assert_allclose(d.max(), 0.6)
+    np.testing.assert_allclose(np.sort(d[0])[1:], [0.6 / np.sqrt(2), 0.6 / np.sqrt(2), 0.6])
