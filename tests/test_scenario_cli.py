@@ -1,0 +1,87 @@
+"""Scenario files and the command line: clear errors naming the key, files written, exit codes."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.cli import main
+from services.scenario import PROFILES, ScenarioError, decode_scenario, encode_scenario, load_scenario
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("[world]\nrobts = 3\n", "unknown field `robts` - at `$.world`"),
+        ("speed = 1\n", "unknown field `speed`"),
+        ("[world]\ndt = -0.1\n", "`$.world.dt`"),
+        ("[noise]\nsigma_range = 0\n", "`$.noise.sigma_range`"),
+        ("runs = 'many'\n", "`$.runs`"),
+        ("controllers = ['bayesian', 'magic']\n", "`$.controllers[1]`"),
+        ("[agent]\nmax_obs_age = 'sometimes'\n", "`$.agent.max_obs_age`"),
+        ("[world]\ngraph = 'edges'\nedges = [[0, 1], [2, 3]]\n", "not weakly connected"),
+        ("[world]\nrobots = 3\ninitial_poses = [[0, 0, 0]]\n", "world.initial_poses"),
+        ("[noise]\ncovariance = [[1.0, 2.0], [2.0, 1.0]]\n", "positive definite"),
+        ("[world\n", "not valid TOML"),
+    ],
+)
+def test_bad_scenarios_name_the_problem(text: str, needle: str) -> None:
+    with pytest.raises(ScenarioError) as exc:
+        decode_scenario(text, "my.toml")
+    assert needle in str(exc.value)
+    assert str(exc.value).startswith("my.toml")
+
+
+def test_profiles_round_trip_through_toml() -> None:
+    for name, scn in PROFILES.items():
+        assert decode_scenario(encode_scenario(scn), name) == scn
+
+
+def test_experiment_cli_writes_outputs(tmp_path: Path) -> None:
+    scn = tmp_path / "s.toml"
+    scn.write_text("name = 'tiny'\nruns = 3\nduration = 3.0\ncontrollers = ['basic', 'ukf']\n[noise]\nsigma_range = 0.3\n")
+    out = tmp_path / "out"
+    rc = main(["experiment", "--scenario", str(scn), "--out", str(out), "--trajectories", "--jobs", "1", "--quiet"])
+    assert rc == 0
+    for f in ("rmse.csv", "summary.csv", "rmse.png", "trajectories.png", "scenario.toml"):
+        assert (out / f).stat().st_size > 0, f
+    rows = list(csv.DictReader(open(out / "rmse.csv")))
+    assert set(rows[0]) == {"time", "controller", "mean", "std"}
+    assert {r["controller"] for r in rows} == {"basic", "ukf"}
+    assert len(rows) == 2 * (int(round(3.0 / 0.064)) + 1)
+    summary = list(csv.DictReader(open(out / "summary.csv")))
+    assert [r["controller"] for r in summary] == ["basic", "ukf"]
+    assert load_scenario(out / "scenario.toml").runs == 3
+    assert (out / "rmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_errors_are_one_line_and_nonzero(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agent]\nparticels = 10\n")
+    assert main(["experiment", "--scenario", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown field `particels`" in err
+    assert main(["experiment", "nosuchprofile"]) == 2
+    assert "unknown profile" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "--runs", "0"])
+    assert exc.value.code == 2
+
+
+def test_help_explains_every_command() -> None:
+    for args in ([], ["experiment"], ["check-condition"]):
+        r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--help"], capture_output=True, text=True)
+        assert r.returncode == 0 and "usage: swarm" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "--help"], capture_output=True, text=True)
+    assert "--scenario" in r.stdout and "--trajectories" in r.stdout and "fig6b" in r.stdout
+
+
+def test_dump_scenario_is_loadable(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "fig6c", "--runs", "7", "--dump-scenario"]) == 0
+    text = capsys.readouterr().out
+    p = tmp_path / "d.toml"
+    p.write_text(text)
+    scn = load_scenario(p)
+    assert scn.runs == 7 and scn.noise.sigma_bearing == 1.0
