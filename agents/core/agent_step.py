@@ -135,12 +135,12 @@ class AgentCore:
         odom = np.asarray(odom, dtype=np.float64)
         if odom.shape != (self.n_agents, 3):
             raise ValueError(f"odom must have shape ({self.n_agents}, 3), got {odom.shape}")
-        if not np.all(np.isfinite(odom)) or not np.isfinite(t):
+        if not (np.isfinite(odom).all() and np.isfinite(t)):
             raise ValueError(f"non-finite odometry or time: t={t!r}, odom={odom.tolist()!r}")
         if len(obs):
-            if np.any(~self.slot_valid[obs.agent, obs.slot]):
+            if not self.slot_valid[obs.agent, obs.slot].all():
                 raise ValueError("observation for a neighbour slot the graph does not have")
-        check_finite_observation(obs.z)
+            check_finite_observation(obs.z)
         if self.t_last is not None:
             self.estimator.predict(self.state, t - self.t_last, rng)
         self.t_last = t

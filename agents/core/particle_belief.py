@@ -26,7 +26,6 @@ from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
 from .estimator import Estimator
-from .geometry import to_local
 from .range_bearing import RangeBearingNoise
 from .resampling import SCHEMES, effective_sample_size
 
@@ -170,34 +169,36 @@ class ParticleBelief(Estimator):
             state.qy[a, k] = qy
         state.w[a, k] = w
 
-    def _local_unit(self, state: ParticleState, odom: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-        """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, each (A, K)."""
+    def _local_unit(self, state: ParticleState, odom: NDArray) -> NDArray:
+        """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K):
+        mean dx, mean dy, mean unit x, mean unit y."""
         o = odom.astype(np.float32)
-        buf = state.scratch(1, (4, *state.qx.shape))
-        dx, dy, inv, tmp = buf[0], buf[1], buf[2], buf[3]
+        buf = state.scratch(1, (5, *state.qx.shape))
+        dx, dy, ux, uy, inv = buf[0], buf[1], buf[2], buf[3], buf[4]
         np.subtract(state.qx, o[:, 0, None, None], out=dx)
         np.subtract(state.qy, o[:, 1, None, None], out=dy)
         np.multiply(dx, dx, out=inv)
-        np.multiply(dy, dy, out=tmp)
-        inv += tmp  # np.hypot is exact but not vectorised for float32: 3x slower than this
+        np.multiply(dy, dy, out=ux)
+        inv += ux  # np.hypot is exact but not vectorised for float32: 3x slower than this
         np.maximum(inv, np.float32(1e-18), out=inv)
         np.sqrt(inv, out=inv)
         np.divide(np.float32(1.0), inv, out=inv)
-        w = state.w
-        mdx = np.einsum("akp,akp->ak", w, dx)
-        mdy = np.einsum("akp,akp->ak", w, dy)
-        np.multiply(dx, inv, out=tmp)
-        ux = np.einsum("akp,akp->ak", w, tmp)
-        np.multiply(dy, inv, out=tmp)
-        uy = np.einsum("akp,akp->ak", w, tmp)
-        return mdx, mdy, ux, uy
+        np.multiply(dx, inv, out=ux)
+        np.multiply(dy, inv, out=uy)
+        # one weighted reduction for all four quantities
+        return np.einsum("akp,cakp->cak", state.w, buf[:4])
 
     def moments(self, state: ParticleState, odom: NDArray, t: float) -> Moments:
-        mdx, mdy, ux, uy = self._local_unit(state, odom)
-        th = odom[:, 2, None]
-        px, py = to_local(mdx.astype(np.float64), mdy.astype(np.float64), th)
-        cos_a, sin_a = to_local(ux.astype(np.float64), uy.astype(np.float64), th)
-        return Moments(px=px, py=py, cos_a=cos_a, sin_a=sin_a, valid=self.fresh(state, t) & state.initialized)
+        m = self._local_unit(state, odom).astype(np.float64)
+        c, s = np.cos(odom[:, 2, None]), np.sin(odom[:, 2, None])
+        # rotate the odometry-frame means into the robot frame, R(-theta)
+        return Moments(
+            px=c * m[0] + s * m[1],
+            py=c * m[1] - s * m[0],
+            cos_a=c * m[2] + s * m[3],
+            sin_a=c * m[3] - s * m[2],
+            valid=self.fresh(state, t) & state.initialized,
+        )
 
     def summary(self, state: ParticleState, odom: NDArray, t: float) -> BeliefSummary:
         px, py = odom_to_relative(state.qx.astype(np.float64), state.qy.astype(np.float64), odom)
