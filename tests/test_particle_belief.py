@@ -100,3 +100,17 @@ def test_systematic_resampling_counts_are_floor_or_ceil(rng: np.random.Generator
         expect = 64 * w[r]
         assert np.all(counts >= np.floor(expect) - 1e-9) and np.all(counts <= np.ceil(expect) + 1e-9)
     assert np.allclose(effective_sample_size(np.full((2, 10), 0.1)), 10)
+
+
+def test_a_cloud_with_no_weight_left_restarts_from_the_reading(rng: np.random.Generator) -> None:
+    noise = RangeBearingNoise.diagonal(0.1, 0.1)
+    pf = ParticleBelief(noise, n_particles=128)
+    st = pf.init_state(1, 1)
+    odom = np.zeros((1, 3))
+    obs = Observations(np.array([0]), np.array([0]), np.array([[1.0, 0.0]]))
+    pf.update(st, obs, odom, 0.0, rng)
+    st.w[:] = 0.0  # every weight underflowed
+    pf.update(st, Observations(np.array([0]), np.array([0]), np.array([[2.0, 0.0]])), odom, 2.0, rng)
+    s = pf.summary(st, odom, 2.0)
+    assert np.all(np.isfinite(s.mean)) and np.isclose(st.w.sum(), 1.0)
+    np.testing.assert_allclose(s.mean[0, 0], [2.0, 0.0], atol=0.05)

@@ -73,3 +73,19 @@ def test_likelihood_wraps_bearing_and_folds_range() -> None:
     # folded range: a reading of 0.05 m is as likely from 0.05 m as from a true range of -0.05 (reflected)
     zc = np.array([0.05, 0.0])
     assert np.isclose(noise.log_likelihood(zc, np.array(0.0), np.array(0.0)), np.log(2) - 0.5 * 0.25, atol=1e-12)
+
+
+@pytest.mark.parametrize("cov", [((0.25, 0.0), (0.0, 0.02)), ((0.0221, -0.0011), (-0.0011, 0.0196))])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_relative_likelihood_is_normalised_exp_of_log_likelihood(cov, dtype, rng: np.random.Generator) -> None:
+    noise = RangeBearingNoise.full(cov)
+    for zr in (0.1, 0.5, 3.0):  # near: folded branch matters; far: skipped
+        z = np.array([[zr, 0.3], [zr, -3.0]])
+        e = rng.uniform(0.0, 4.0, (2, 300)).astype(dtype)
+        a = rng.uniform(-np.pi, np.pi, (2, 300)).astype(dtype)
+        ref = np.exp(noise.log_likelihood(z[:, None, :], e.astype(float), a.astype(float)))
+        ref /= ref.max(axis=1, keepdims=True)
+        got = noise.relative_likelihood(z[:, None, :], e, a)
+        assert got.dtype == dtype
+        got = got / got.max(axis=1, keepdims=True)
+        np.testing.assert_allclose(got, ref, rtol=1e-4 if dtype == np.float32 else 1e-10, atol=1e-6)

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import to_local
 
 
 @dataclass
@@ -75,9 +74,12 @@ class BeliefSummary:
 def odom_to_relative(qx: NDArray, qy: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
     """Odometry-frame points (A, ...) -> robot-frame relative positions [m]; odom (A, 3) per row."""
     shape = (-1,) + (1,) * (qx.ndim - 1)
-    ox = odom[:, 0].reshape(shape)
-    oy = odom[:, 1].reshape(shape)
-    return to_local(qx - ox, qy - oy, odom[:, 2].reshape(shape))
+    o = odom.reshape(-1, 3)
+    dx = qx - o[:, 0].reshape(shape)
+    dy = qy - o[:, 1].reshape(shape)
+    c = np.cos(o[:, 2]).reshape(shape)
+    s = np.sin(o[:, 2]).reshape(shape)
+    return c * dx + s * dy, c * dy - s * dx
 
 
 def relative_to_odom(px: NDArray, py: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:

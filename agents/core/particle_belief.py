@@ -133,8 +133,10 @@ class ParticleBelief(Estimator):
 
     def _update(self, state: ParticleState, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None:
         first = ~state.initialized[obs.agent, obs.slot]
-        if first.any():
-            self._initialise(state, obs.agent[first], obs.slot[first], obs.z[first], odom, rng)
+        if not first.any():
+            self._reweight(state, obs.agent, obs.slot, obs.z, odom, rng)
+            return
+        self._initialise(state, obs.agent[first], obs.slot[first], obs.z[first], odom, rng)
         seen = ~first
         if seen.any():
             self._reweight(state, obs.agent[seen], obs.slot[seen], obs.z[seen], odom, rng)
@@ -150,13 +152,20 @@ class ParticleBelief(Estimator):
         state.initialized[a, k] = True
 
     def _reweight(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
-        qx, qy = state.qx[a, k].astype(np.float64), state.qy[a, k].astype(np.float64)  # (M, P)
-        px, py = odom_to_relative(qx, qy, odom[a])
-        logl = self.noise.log_likelihood(z[:, None, :], np.hypot(px, py), np.arctan2(py, px))
-        logw = np.log(np.maximum(state.w[a, k].astype(np.float64), 1e-300)) + logl
-        logw -= logw.max(axis=1, keepdims=True)
-        w = np.exp(logw)
-        w /= w.sum(axis=1, keepdims=True)
+        qx, qy = state.qx[a, k], state.qy[a, k]  # (M, P) float32 copies
+        px, py = odom_to_relative(qx, qy, odom[a].astype(np.float32))
+        e = np.sqrt(px * px + py * py)
+        w = state.w[a, k] * self.noise.relative_likelihood(z[:, None, :], e, np.arctan2(py, px))
+        total = w.sum(axis=1, keepdims=True)
+        # every particle at essentially zero likelihood (a reading far outside the cloud): trust the reading,
+        # restart this neighbour's cloud from it rather than divide by zero
+        lost = total[:, 0] <= 1e-300
+        if lost.any():
+            self._initialise(state, a[lost], k[lost], z[lost], odom, rng)
+            w[lost] = 1.0 / self.n_particles
+            qx[lost], qy[lost] = state.qx[a[lost], k[lost]], state.qy[a[lost], k[lost]]
+            total[lost] = 1.0
+        w /= total
         low = effective_sample_size(w) < self.resample_threshold * self.n_particles
         if low.any():
             idx = self._resample(w[low], rng)

@@ -43,12 +43,13 @@ def check_finite_observation(z: NDArray, what: str = "observation") -> None:
     z = np.asarray(z)
     if z.shape[-1:] != (2,):
         raise ValueError(f"{what}: expected [..., 2] = [range, bearing], got shape {z.shape}")
+    if np.isfinite(z).all() and (z[..., 0] >= 0).all():
+        return
     if not np.all(np.isfinite(z)):
         bad = np.argwhere(~np.isfinite(z))[0]
         raise ValueError(f"{what}: non-finite value {z[tuple(bad)]!r} at index {tuple(int(b) for b in bad)}")
-    if np.any(z[..., 0] < 0):
-        bad = np.argwhere(z[..., 0] < 0)[0]
-        raise ValueError(f"{what}: negative range {z[(*bad, 0)]!r} m at index {tuple(int(b) for b in bad)}")
+    bad = np.argwhere(z[..., 0] < 0)[0]
+    raise ValueError(f"{what}: negative range {z[(*bad, 0)]!r} m at index {tuple(int(b) for b in bad)}")
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class RangeBearingNoise:
     covariance: tuple[tuple[float, float], tuple[float, float]]
     _chol: NDArray = field(init=False, repr=False, compare=False)
     _inv: NDArray = field(init=False, repr=False, compare=False)
+    _inv_scalars: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         cov = np.asarray(self.covariance, dtype=np.float64)
@@ -72,6 +74,10 @@ class RangeBearingNoise:
             raise ValueError(f"noise covariance must be positive definite, got {self.covariance!r}")
         object.__setattr__(self, "_chol", np.linalg.cholesky(cov))
         object.__setattr__(self, "_inv", np.linalg.inv(cov))
+        # Sigma^-1 entries as scalars of each float type, for the per-particle likelihood
+        inv = np.linalg.inv(cov)
+        consts = {t: tuple(t(v) for v in (inv[0, 0], inv[0, 1], inv[1, 1])) for t in (np.float32, np.float64)}
+        object.__setattr__(self, "_inv_scalars", consts)
 
     @classmethod
     def diagonal(cls, sigma_range: float, sigma_bearing: float) -> "RangeBearingNoise":
@@ -128,6 +134,40 @@ class RangeBearingNoise:
         direct = self._quadratic(z[..., 0] - e, da)
         folded = self._quadratic(-z[..., 0] - e, da)
         return np.logaddexp(direct, folded)
+
+    def relative_likelihood(self, z: NDArray, e: NDArray, alpha: NDArray) -> NDArray:
+        """``pdf_z`` of :meth:`log_likelihood`, divided by its maximum over the last axis: (M, P) -> (M, P).
+
+        What a weight update needs, without a log/exp round trip and safe from underflow. Keeps the
+        dtype of ``e`` (float32 particles stay float32). The folded branch differs from the direct one
+        by ``t = -2 z_e (a e - b d_alpha)`` (``[[a, b], [b, d]] = Sigma^-1``); where ``t < -40`` for every
+        particle its contribution is below 1e-17 of the direct one and it is skipped.
+        """
+        dt = e.dtype
+        ze = z[..., 0].astype(dt)
+        da = z[..., 1].astype(dt) - alpha
+        da = np.pi - np.mod(np.pi - da, 2.0 * np.pi)  # wrapped to (-pi, pi], as wrap_angle
+        de = ze - e
+        a, b, d = self._inv_scalars[dt.type]
+        q = de * de
+        q *= a * -0.5
+        if b != 0:
+            q -= b * de * da
+        q -= (d * 0.5) * da * da
+        t = a * e
+        if b != 0:
+            t -= b * da
+        t *= ze * -2.0
+        if t.max() <= -40.0:
+            q -= q.max(axis=-1, keepdims=True)
+            return np.exp(q, out=q)
+        q2 = q + t
+        top = np.maximum(q.max(axis=-1, keepdims=True), q2.max(axis=-1, keepdims=True))
+        q -= top
+        q2 -= top
+        out = np.exp(q, out=q)
+        out += np.exp(q2, out=q2)
+        return out
 
     def _quadratic(self, de: NDArray, da: NDArray) -> NDArray:
         a, b, d = self._inv[0, 0], self._inv[0, 1], self._inv[1, 1]

@@ -1,0 +1,107 @@
+"""Benchmark: one robot's filter + control step (Bayesian, 512 particles per neighbour).
+
+Prints the median time of ``AgentCore.step`` (batch of one agent) beside a straightforward
+per-neighbour-loop numpy implementation of the same algorithm (float64, ``rng.normal``), measured
+in the same run, interleaved, for 3 and 50 neighbours. The headline row is a real schedule: a
+step every 64 ms and each neighbour observed every 2 s with a random phase (the paper's 0.5 Hz),
+so about one step in ten carries a reading; the breakdown rows time steps without and with one.
+
+    python bench/agent_step.py [--repeats N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+
+from agents.core.agent_step import AgentConfig, AgentCore
+from agents.core.belief import Observations
+from agents.core.range_bearing import RangeBearingNoise
+
+NOISE = RangeBearingNoise.diagonal(0.5, 0.14)
+P = 512
+K_U, K_W = 0.5, 2.0
+WALK = 0.1
+
+
+class LoopFilter:
+    """The baseline: a list of per-neighbour particle sets, each processed in its own numpy calls."""
+
+    def __init__(self, k: int, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.parts = [np.column_stack([rng.normal(1.0, 0.5, P), rng.normal(0.3, 0.5, P)]) for _ in range(k)]
+        self.w = [np.full(P, 1.0 / P) for _ in range(k)]
+        self.inv = np.linalg.inv(np.asarray(NOISE.covariance))
+
+    def step(self, u_prev: float, w_prev: float, dt: float, z: dict[int, np.ndarray]) -> tuple[float, float]:
+        u = w = 0.0
+        c, s = np.cos(w_prev * dt), np.sin(w_prev * dt)
+        rot = np.array([[c, s], [-s, c]])  # R(-omega dt)
+        for j, (p, wt) in enumerate(zip(self.parts, self.w)):
+            # Eq. 11: the robot's own motion, then the random walk
+            p[:, 0] -= u_prev * dt
+            p[:] = p @ rot.T
+            p += self.rng.normal(0.0, WALK * np.sqrt(dt), p.shape)
+            if j in z:
+                e = np.hypot(p[:, 0], p[:, 1])
+                a = np.arctan2(p[:, 1], p[:, 0])
+                d = np.column_stack([z[j][0] - e, (z[j][1] - a + np.pi) % (2 * np.pi) - np.pi])
+                wt *= np.exp(-0.5 * np.einsum("pi,ij,pj->p", d, self.inv, d))
+                wt /= wt.sum()
+                if 1.0 / (wt @ wt) < P / 2:
+                    idx = np.searchsorted(np.cumsum(wt), (self.rng.random() + np.arange(P)) / P)
+                    p[:] = p[np.minimum(idx, P - 1)]
+                    wt[:] = 1.0 / P
+            e = np.hypot(p[:, 0], p[:, 1])
+            u += K_U * (wt @ p[:, 0])
+            w += K_W * (wt @ (p[:, 1] / np.maximum(e, 1e-12)))
+        return u, w
+
+
+def bench(k: int, repeats: int, mode: str) -> tuple[float, float]:
+    """mode: "schedule" (0.5 Hz per neighbour, random phases), "none" or "one" observation per step."""
+    rng = np.random.default_rng(0)
+    core = AgentCore(AgentConfig(noise=NOISE, particles=P, walk_sigma=WALK), np.ones((1, k), bool))
+    odom = np.zeros((1, 3))
+    first = Observations(np.zeros(k, np.intp), np.arange(k), np.tile([1.0, 0.3], (k, 1)))
+    core.step(0.0, odom, first, rng)
+    loop = LoopFilter(k, np.random.default_rng(1))
+    due = np.random.default_rng(2).uniform(0, 2.0, k)
+    reading = np.array([1.0, 0.3])
+    ours, base = [], []
+    for i in range(repeats):
+        t = 0.064 * (i + 1)
+        if mode == "schedule":
+            seen = np.flatnonzero(due <= t)
+            due[seen] += 2.0
+        else:
+            seen = np.array([0] if mode == "one" else [], dtype=np.intp)
+        obs = Observations(np.zeros(len(seen), np.intp), seen, np.tile(reading, (len(seen), 1)))
+        t0 = time.perf_counter_ns()
+        core.step(t, odom, obs, rng)
+        t1 = time.perf_counter_ns()
+        loop.step(0.1, 0.2, 0.064, {int(j): reading for j in seen})
+        t2 = time.perf_counter_ns()
+        ours.append(t1 - t0)
+        base.append(t2 - t1)
+    return float(np.median(ours)) / 1e3, float(np.median(base)) / 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3000)
+    args = ap.parse_args()
+    print(f"machine: {platform.machine()}, {platform.processor() or platform.platform()}, python {platform.python_version()}, numpy {np.__version__}")
+    print(f"{'neighbours':>10s} {'readings':>16s} {'ours [us]':>10s} {'loop [us]':>10s} {'speed-up':>8s}  target")
+    for k, target in ((3, 60.0), (50, 500.0)):
+        for mode, label in (("schedule", "0.5 Hz schedule"), ("none", "none this step"), ("one", "one this step")):
+            o, b = bench(k, args.repeats if k == 3 else max(300, args.repeats // 5), mode)
+            verdict = f"<= {target:g} us: {'met' if o <= target else 'MISSED'}" if mode == "schedule" else ""
+            print(f"{k:10d} {label:>16s} {o:10.1f} {b:10.1f} {b / o:7.1f}x  {verdict}")
+
+
+if __name__ == "__main__":
+    main()
