@@ -18,10 +18,7 @@ import time
 import msgspec
 import numpy as np
 
-from agents.core.agent_step import AgentCore
-from agents.core.belief import Observations
-from agents.core.world import World
-from services.experiment import block_generators, run_experiment
+from services.experiment import run_experiment, run_single
 from services.scenario import PROFILES, Scenario
 
 
@@ -29,19 +26,7 @@ def one_agent_at_a_time(scn: Scenario, controller: str, runs: int) -> float:
     """Seconds for ``runs`` runs with one AgentCore of batch 1 per robot (no vectorisation across agents)."""
     t0 = time.perf_counter()
     for r in range(runs):
-        rng_init, rng_world, rng_agent = block_generators(scn.seed, 10_000 + r, controller)
-        world = World(scn.world_config(), 1, rng_init)
-        n = scn.world.robots
-        agents = [AgentCore(scn.agent_config(controller), world.slot_valid[i : i + 1]) for i in range(n)]
-        for _ in range(scn.steps):
-            obs = world.sense(rng_world)
-            odom = world.odometry()
-            u, w = np.zeros(n), np.zeros(n)
-            for i, core in enumerate(agents):
-                mine = obs.agent == i
-                out = core.step(world.t, odom[i : i + 1], Observations(np.zeros(mine.sum(), np.intp), obs.slot[mine], obs.z[mine]), rng_agent)
-                u[i], w[i] = out.u[0], out.omega[0]
-            world.step(u, w)
+        run_single(scn, controller, block=10_000 + r)
     return time.perf_counter() - t0
 
 

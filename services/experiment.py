@@ -4,10 +4,9 @@ Runs are processed in blocks of ``block_runs`` worlds; one block is one batch th
 :class:`agents.core.agent_step.AgentCore` a robot process uses (batch = runs x robots). Blocks
 are independent tasks, spread over worker processes.
 
-Determinism: every block draws from generators seeded by ``SeedSequence(seed, spawn_key=...)``:
-``(block, 0)`` for the initial poses and observation phases (shared by every controller, so the
-controllers are compared on the same worlds), ``(block, 1 + c, 0)`` for controller c's sensing
-noise and ``(block, 1 + c, 1)`` for its agents' filters. The numbers depend on the seed, the
+Determinism: every block draws from the generators of :mod:`agents.core.seeding`: the initial
+poses and observation phases are shared by every controller (so the controllers are compared on
+the same worlds), the sensing noise and the filters have streams of their own. The numbers depend on the seed, the
 scenario and ``block_runs`` only, not on the number of worker processes or on which other
 controllers run beside.
 """
@@ -25,6 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.core.agent_step import CONTROLLERS, AgentCore
+from agents.core.belief import Observations
+from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
 from agents.core.world import World, pairwise_rmse
 
 from .scenario import Scenario
@@ -35,10 +36,10 @@ CONVERGED_RMSE = 0.2  # [m]
 
 
 def block_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    """(world init, sensing noise, agent filters) generators of one block and controller."""
-    c = 1 + CONTROLLERS.index(controller)
-    mk = lambda *key: np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))  # noqa: E731
-    return mk(block, 0), mk(block, c, 0), mk(block, c, 1)
+    """(world init, sensing noise, agent filters) generators of one block and controller (see :mod:`agents.core.seeding`)."""
+    c = CONTROLLERS.index(controller)
+    init, noise = world_generators(seed, block, c)
+    return init, noise, batch_agent_generator(seed, block, c)
 
 
 @dataclass
@@ -180,3 +181,36 @@ def run_experiment(
     cpu = {c: sum(r.seconds for r in results if r.controller == c) for c in controllers}
     times = np.arange(scn.steps + 1) * scn.world.dt
     return ExperimentResult(scn, controllers, times, rmse, traj, wall, cpu, block_runs, jobs)  # type: ignore[arg-type]
+
+
+def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None = None) -> NDArray:
+    """One world, one :class:`AgentCore` of batch 1 per robot, each with its own generator.
+
+    This is exactly what a lockstep run over the bus computes (simulator + one agent process per
+    robot); it is the reference the distributed run must reproduce. Returns poses (T + 1, N, 3).
+    """
+    c = CONTROLLERS.index(controller)
+    rng_init, rng_world = world_generators(scn.seed, block, c)
+    world = World(scn.world_config(), 1, rng_init)
+    n = scn.world.robots
+    distance = scn.formation_distances(world.slot_neighbor) if scn.agent.law == "formation" else None
+    agents = [
+        AgentCore(scn.agent_config(controller), world.slot_valid[i : i + 1], None if distance is None else distance[i : i + 1])
+        for i in range(n)
+    ]
+    rngs = [agent_generator(scn.seed, block, c, i) for i in range(n)]
+    steps = scn.steps if steps is None else steps
+    poses = np.empty((steps + 1, n, 3))
+    poses[0] = world.pose[0]
+    for k in range(steps):
+        obs = world.sense(rng_world)
+        odom = world.odometry()
+        u, w = np.zeros(n), np.zeros(n)
+        for i, core in enumerate(agents):
+            mine = obs.agent == i
+            sub = Observations(np.zeros(int(mine.sum()), np.intp), obs.slot[mine], obs.z[mine])
+            out = core.step(world.t, odom[i : i + 1], sub, rngs[i])
+            u[i], w[i] = out.u[0], out.omega[0]
+        world.step(u, w)
+        poses[k + 1] = world.pose[0]
+    return poses

@@ -99,6 +99,15 @@ class Scenario(_Base):
 
     # --- derived configuration for the core -------------------------------------------------
 
+    def robot_names(self) -> list[str]:
+        """Bus names of the simulated robots: r0, r1, ..."""
+        return [f"r{i}" for i in range(self.world.robots)]
+
+    def controller_index(self, controller: str) -> int:
+        from agents.core.agent_step import CONTROLLERS as _C
+
+        return _C.index(controller)
+
     @property
     def steps(self) -> int:
         return int(round(self.duration / self.world.dt))

@@ -60,3 +60,20 @@ def test_motion_estimator_compensates_own_motion(rng: np.random.Generator) -> No
     out = core.step(1.0, np.array([[0.4, 0.0, np.pi / 2]]), Observations.empty(), rng, want_belief=True)
     assert out.belief is not None
     np.testing.assert_allclose(out.belief.mean[0, 0], [0.0, -0.6], atol=1e-12)
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_add_slots_keeps_existing_beliefs(controller: str) -> None:
+    rng = np.random.default_rng(3)
+    core = AgentCore(AgentConfig(noise=NOISE, controller=controller, particles=64), np.ones((1, 1), bool))
+    odom = np.zeros((1, 3))
+    core.step(0.0, odom, Observations(np.array([0]), np.array([0]), np.array([[1.0, 0.5]])), rng)
+    before = core.step(0.064, odom, Observations.empty(), np.random.default_rng(9), want_belief=True).belief
+    core.add_slots(2)
+    assert core.n_slots == 3
+    after = core.estimator.summary(core.state, odom, 0.064)
+    assert before is not None
+    np.testing.assert_allclose(after.mean[0, 0], before.mean[0, 0], atol=0.05)
+    assert after.valid.tolist() == [[True, False, False]]
+    out = core.step(0.128, odom, Observations(np.array([0]), np.array([2]), np.array([[2.0, -0.5]])), rng, want_belief=True)
+    assert out.belief is not None and out.belief.valid.tolist() == [[True, False, True]]

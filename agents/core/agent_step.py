@@ -120,6 +120,29 @@ class AgentCore:
     def n_agents(self) -> int:
         return int(self.slot_valid.shape[0])
 
+    @property
+    def n_slots(self) -> int:
+        return int(self.slot_valid.shape[1])
+
+    def add_slots(self, extra: int, formation_distance: float = 0.0) -> None:
+        """Grow every agent's neighbour slots by ``extra`` (a robot that meets a new neighbour).
+
+        Existing beliefs are kept; the new slots are valid and not yet observed.
+        """
+        if extra <= 0:
+            return
+        a, k = self.slot_valid.shape
+        fresh = self.estimator.init_state(a, k + extra)
+        for name, old in vars(self.state).items():
+            new = getattr(fresh, name)
+            if isinstance(old, np.ndarray) and old.ndim >= 2 and old.shape[:2] == (a, k):
+                new[:, :k] = old
+        self.state = fresh
+        self.slot_valid = np.concatenate([self.slot_valid, np.ones((a, extra), bool)], axis=1)
+        if self.formation_distance is not None:
+            pad = np.full((a, extra), formation_distance)
+            self.formation_distance = np.concatenate([self.formation_distance, pad], axis=1)
+
     def step(
         self,
         t: float,
