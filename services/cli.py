@@ -14,6 +14,7 @@ import numpy as np
 from agents.core.agent_step import CONTROLLERS
 
 from .scenario import PROFILES, Scenario, ScenarioError, encode_scenario, load_scenario
+from .zenoh_config import ZenohSetupError
 
 
 class CLIError(Exception):
@@ -210,6 +211,200 @@ def cmd_check_condition(args: argparse.Namespace) -> int:
     return 1 if (args.strict and worst_fraction > 0) else 0
 
 
+# ---------------------------------------------------------------- runtime commands
+
+
+def _scenario_or_default(path: str | None) -> Scenario:
+    return load_scenario(path) if path else Scenario()
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agents.core.seeding import agent_generator, robot_index_from_name
+    from agents.node import AgentNode, AgentSettings
+    from schemas.keys import check_name
+
+    from .runtime import session, setup_logging, stop_on_signals
+    from .zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    try:
+        check_name(args.robot, "robot")
+        check_name(args.swarm, "swarm")
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    scn = _scenario_or_default(args.scenario)
+    if args.sigma_range is not None or args.sigma_bearing is not None:
+        noise = msgspec.structs.replace(
+            scn.noise,
+            sigma_range=args.sigma_range or scn.noise.sigma_range,
+            sigma_bearing=args.sigma_bearing or scn.noise.sigma_bearing,
+            covariance=None,
+            measured=False,
+        )
+        scn = msgspec.structs.replace(scn, noise=noise)
+    controller = args.controller or (scn.controllers[0] if args.scenario else "bayesian")
+    names = scn.robot_names()
+    neighbors = None
+    distance = None
+    if args.scenario and args.robot in names:
+        i = names.index(args.robot)
+        wcfg = scn.world_config()
+        assert wcfg.adjacency is not None
+        neighbors = [names[j] for j in np.flatnonzero(wcfg.adjacency[i])]
+        index = i
+        if scn.agent.law == "formation":
+            from agents.core.control_laws import square_offsets
+
+            off = square_offsets(len(names), scn.agent.formation_diagonal)
+            distance = {names[j]: float(np.linalg.norm(off[i] - off[j])) for j in range(len(names)) if j != i}
+    else:
+        index = robot_index_from_name(args.robot)
+    cfg = scn.agent_config(controller)
+    seed = scn.seed if args.seed is None else args.seed
+    settings = AgentSettings(
+        robot=args.robot,
+        agent=cfg,
+        generator=agent_generator(seed, 0, scn.controller_index(controller), index),
+        swarm=args.swarm,
+        clock=args.clock,
+        period=args.period,
+        belief_every=args.belief_every,
+        neighbors=neighbors,
+        formation_distance=distance,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        return AgentNode(sess, settings).run(stop)
+
+
+def cmd_simulator(args: argparse.Namespace) -> int:
+    from .runtime import session, setup_logging, stop_on_signals
+    from .simulator import Simulator, SimulatorSettings
+    from .zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    scn = _resolve_scenario(args)
+    settings = SimulatorSettings(
+        scenario=scn,
+        controller=args.controller[0] if args.controller else scn.controllers[0],
+        swarm=args.swarm,
+        clock="realtime" if args.realtime else "lockstep",
+        cmd_timeout=args.cmd_timeout,
+        tick_timeout=args.tick_timeout,
+        wait_agents=args.wait_agents,
+        speed=args.speed,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        res = Simulator(sess, settings).run(stop)
+    print(f"simulated {res.times[-1]:.2f} s in {res.wall_seconds:.1f} s; final RMSE {res.rmse[-1]:.3f} m; {res.stats}")
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .runtime import session, setup_logging, stop_on_signals
+    from .zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    opts = options_from_args(args).with_mode("router")
+    if not opts.listen and not opts.config_file:
+        raise CLIError("give --listen ENDPOINT (e.g. tcp/127.0.0.1:7447) or --zenoh-config FILE")
+    stop = stop_on_signals()
+    with session(opts) as sess:
+        print(f"zenoh router {sess.zid()} listening on {', '.join(opts.listen) or 'the configured endpoints'}", flush=True)
+        stop.wait()
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .launcher import LaunchSettings, launch, summarize
+    from .plots import plot_rmse, plot_trajectories
+    from .runtime import setup_logging, stop_on_signals
+
+    setup_logging(args.log_level)
+    if args.scenario:
+        scn = load_scenario(args.scenario)
+    else:
+        scn = PROFILES["fig6b"]
+    changes: dict[str, object] = {"runs": 1}
+    if args.duration is not None:
+        changes["duration"] = args.duration
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.robots is not None:
+        changes["world"] = msgspec.structs.replace(scn.world, robots=args.robots)
+    scn = msgspec.structs.replace(scn, **changes)
+    from .scenario import decode_scenario
+
+    scn = decode_scenario(encode_scenario(scn), "command line")
+    controller = args.controller[0] if args.controller else "bayesian"
+    out = Path(args.out)
+    clock = "realtime" if args.realtime else "lockstep"
+    print(
+        f"swarm sim: {scn.world.robots} agent processes ({controller}), {clock}, {scn.duration:g} s, "
+        f"noise {_noise_text(scn)}, seed {scn.seed}" + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
+        flush=True,
+    )
+    steps = scn.steps
+    bar = tqdm(total=steps, unit="step", desc="sim", disable=args.quiet, file=sys.stderr)
+    from agents.core.world import pairwise_rmse
+
+    def progress(k: int, t: float, pose: np.ndarray) -> None:
+        bar.update(k - bar.n)
+        if k % 16 == 0 or k == steps:
+            bar.set_postfix_str(f"t={t:5.1f}s RMSE={float(pairwise_rmse(pose)):.3f}m")
+
+    stop = stop_on_signals()
+    settings = LaunchSettings(
+        scenario=scn,
+        controller=controller,
+        clock=clock,
+        connect=tuple(args.connect),
+        listen=tuple(args.listen),
+        out=out,
+        log_level=args.log_level,
+    )
+    res = launch(settings, stop, progress)
+    bar.close()
+    summ = summarize(res)
+    times, rmse = res.times, res.rmse
+    with open(out / "rmse.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time", "controller", "mean", "std"])
+        for t, r in zip(times, rmse):
+            w.writerow([f"{t:.3f}", controller, f"{r:.6f}", "0.000000"])
+    plot_trajectories({controller: res.poses}, out / "trajectories.png", scn.world.arena, title=f"swarm sim: {controller}, seed {scn.seed}")
+    plot_rmse(times, {controller: rmse[None]}, out / "rmse.png", title=f"swarm sim: {controller}")
+    conv = summ["t_below_0.2m"]
+    print(
+        f"simulated {summ['sim_seconds']:.1f} s in {summ['wall_seconds']:.1f} s wall; RMSE {summ['initial_rmse']:.3f} -> "
+        f"{summ['final_rmse']:.3f} m; below 0.2 m " + ("never" if not np.isfinite(conv) else f"at {conv:.1f} s")
+    )
+    st = res.stats
+    print(
+        f"twists {st['twists']}, missing {st['missing_twists']}, stale {st['stale_twists']}, deadman stops {st['deadman_stops']}; "
+        f"rejected payloads {res.rejections or 0}; agents dropped {res.dropped_agents or 'none'}"
+    )
+    print(f"wrote {out / 'rmse.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}, {out / 'scenario.toml'}")
+    return 130 if stop.is_set() else 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    import json
+
+    from schemas.codec import json_schemas
+
+    schemas = json_schemas()
+    if args.kind:
+        if args.kind not in schemas:
+            raise CLIError(f"unknown message kind {args.kind!r}; one of {', '.join(schemas)}")
+        schemas = {args.kind: schemas[args.kind]}
+    print(json.dumps(schemas, indent=2))
+    return 0
+
+
 # ---------------------------------------------------------------- parser
 
 
@@ -271,6 +466,78 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--strict", action="store_true", help="exit 1 if any geometry violates the condition")
     c.set_defaults(func=cmd_check_condition)
+
+    from .zenoh_config import add_zenoh_arguments
+
+    a = sub.add_parser(
+        "agent",
+        help="run one robot's agent: Bayes filter + control law on its own Zenoh keys",
+        description="Subscribe to swarm/<swarm>/<robot>/obs, odom and the clock; publish cmd_vel and belief; "
+        "declare swarm/<swarm>/<robot>/alive/agent. SIGINT/SIGTERM publish a zero twist and exit 0.",
+    )
+    a.add_argument("--robot", required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
+    a.add_argument("--swarm", default="demo", help="swarm name in the keys (default demo)")
+    a.add_argument("--controller", choices=CONTROLLERS, help="estimator (default: the scenario's first, or bayesian)")
+    a.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
+    a.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime", help="react in real time or answer the simulator's ticks")
+    a.add_argument("--period", type=_positive_float, default=0.064, help="real-time control period [s] (default 0.064)")
+    a.add_argument("--belief-every", type=int, default=4, help="publish the belief every N steps, 0 = never (default 4)")
+    a.add_argument("--sigma-range", type=_positive_float, help="range noise of the board [m] (overrides the scenario)")
+    a.add_argument("--sigma-bearing", type=_positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
+    a.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
+    a.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_arguments(a)
+    a.set_defaults(func=cmd_agent)
+
+    sm = sub.add_parser(
+        "simulator",
+        help="run the simulator service: poses, readings and odometry out, twists in",
+        description="Simulate a scenario's robots behind their keys. Lockstep (default): tick, wait for every live "
+        "agent's twist, integrate. --realtime: paced by the wall clock, deadman stop on stale commands.",
+    )
+    sm.add_argument("profile", nargs="?", help=f"built-in scenario: {', '.join(PROFILES)} (default fig6b)")
+    sm.add_argument("--scenario", metavar="FILE.toml")
+    sm.add_argument("--seed", type=int)
+    sm.add_argument("--duration", type=_positive_float, help="simulated seconds (default: the scenario's)")
+    sm.add_argument("--controller", type=_controllers, help="selects the sensing-noise stream of the seed (default: the scenario's first)")
+    sm.add_argument("--swarm", default="demo")
+    sm.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
+    sm.add_argument("--speed", type=_positive_float, default=1.0, help="real-time factor (default 1)")
+    sm.add_argument("--cmd-timeout", type=_positive_float, default=0.5, help="deadman: stop a robot whose command is older [s]")
+    sm.add_argument("--tick-timeout", type=_positive_float, default=2.0, help="lockstep: longest wait for the agents' twists [s]")
+    sm.add_argument("--wait-agents", type=_nonneg_float, default=20.0, help="lockstep: wait this long for all agents at start [s]")
+    sm.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_arguments(sm)
+    sm.set_defaults(func=cmd_simulator)
+
+    r = sub.add_parser("router", help="run an embedded Zenoh router (no zenohd needed)",
+                       description="A Zenoh router in this process, e.g. swarm router --listen tcp/127.0.0.1:7447.")
+    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_arguments(r, default_mode="router")
+    r.set_defaults(func=cmd_router)
+
+    si = sub.add_parser(
+        "sim",
+        help="the main job: embedded router + simulator + one agent process per robot, with progress and a summary",
+        description="Start an embedded Zenoh router (or join one with --connect), the simulator and N agent processes; "
+        "show sim time and RMSE while running; end with a summary, rmse.csv, rmse.png and trajectories.png in --out.",
+    )
+    si.add_argument("--robots", type=_positive_int, help="number of robots (default 4)")
+    si.add_argument("--controller", type=_controllers, help="estimator of every agent (default bayesian)")
+    si.add_argument("--duration", type=_positive_float, help="simulated seconds (default 60)")
+    si.add_argument("--seed", type=int, help="seed (default 0)")
+    si.add_argument("--realtime", action="store_true", help="real-time clocks instead of lockstep")
+    si.add_argument("--scenario", metavar="FILE.toml", help="scenario file (default: the Fig. 6b profile)")
+    si.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="where the embedded router listens, so outside tools can watch")
+    si.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="join an existing router instead of starting one")
+    si.add_argument("--out", default="out/sim", metavar="DIR", help="output folder (default out/sim)")
+    si.add_argument("--quiet", action="store_true", help="no progress bar")
+    si.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    si.set_defaults(func=cmd_sim)
+
+    sc = sub.add_parser("schema", help="print the JSON Schema of every bus message", description="JSON Schema (2020-12) of each message, by key kind.")
+    sc.add_argument("kind", nargs="?", help="one of pose, obs, odom, cmd_vel, belief, clock")
+    sc.set_defaults(func=cmd_schema)
     return p
 
 
@@ -282,7 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except (CLIError, ScenarioError) as exc:
+    except (CLIError, ScenarioError, ZenohSetupError) as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

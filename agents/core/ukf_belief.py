@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import MerweScaledSigmaPoints
 from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
@@ -65,6 +64,10 @@ class UnscentedBelief(Estimator):
         self.measurement = measurement
         if not walk_sigma >= 0:
             raise ValueError(f"walk_sigma must be >= 0 m/sqrt(s), got {walk_sigma}")
+        # imported here: filterpy pulls in scipy, a second and a half of start-up every agent process
+        # that does not run a UKF should not pay
+        from filterpy.kalman import MerweScaledSigmaPoints
+
         points = MerweScaledSigmaPoints(2, alpha=alpha, beta=beta, kappa=kappa)
         self.noise = noise
         self.walk_sigma = float(walk_sigma)

@@ -1,0 +1,283 @@
+"""The simulator service: the world of a scenario behind the robots' keys.
+
+Publishes every robot's ``pose`` (ground truth), ``obs`` (its range-and-bearing readings) and
+``odom`` (its own pose and applied twist: perfect encoders), and applies ``cmd_vel``.
+
+- ``lockstep``: per step, publish the readings and odometry of that instant, then the ``clock`` tick;
+  wait for a twist stamped with that tick from every robot whose agent's liveliness token is
+  present (at most ``tick_timeout`` seconds; a robot without an answer stands still for the step,
+  and an agent whose token disappears is dropped: its robot stops); integrate; repeat. Runs as
+  fast as the agents answer, and reproduces :func:`services.experiment.run_single` exactly.
+- ``realtime``: paced by the wall clock; each robot follows its latest command, or stops once that
+  command is older than ``cmd_timeout`` (deadman).
+
+The world is :class:`agents.core.world.World` with one run: the same code as the experiment engine.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from agents.core.seeding import world_generators
+from agents.core.world import World, pairwise_rmse
+from schemas.codec import CODECS, Rejections
+from schemas.keys import Keys
+from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
+
+from .scenario import Scenario
+
+log = logging.getLogger("swarm.simulator")
+
+
+@dataclass
+class SimulatorSettings:
+    scenario: Scenario
+    controller: str = "bayesian"  # selects the sensing-noise stream (agents.core.seeding)
+    swarm: str = "demo"
+    clock: str = "lockstep"
+    duration: float | None = None
+    cmd_timeout: float = 0.5
+    tick_timeout: float = 2.0
+    wait_agents: float = 20.0
+    speed: float = 1.0  # real-time factor (realtime clock only)
+    block: int = 0
+
+
+@dataclass
+class SimResult:
+    """times (T + 1,) [s]; poses (T + 1, N, 3); stats: counters."""
+
+    names: list[str]
+    times: np.ndarray
+    poses: np.ndarray
+    stats: dict[str, int] = field(default_factory=dict)
+    rejections: dict[str, int] = field(default_factory=dict)
+    dropped_agents: list[str] = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+    @property
+    def rmse(self) -> np.ndarray:
+        return pairwise_rmse(self.poses)
+
+
+class Simulator:
+    def __init__(self, session: zenoh.Session, s: SimulatorSettings) -> None:
+        if s.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', not {s.clock!r}")
+        self.session = session
+        self.s = s
+        self.keys = Keys(s.swarm)
+        scn = s.scenario
+        self.names = scn.robot_names()
+        self.index = {n: i for i, n in enumerate(self.names)}
+        c = scn.controller_index(s.controller)
+        rng_init, self.rng = world_generators(scn.seed, s.block, c)
+        self.world = World(scn.world_config(), 1, rng_init)
+        self.rejections = Rejections()
+        self.cmds: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
+        self.alive: set[str] = set()
+        self._alive_lock = threading.Lock()
+        self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists")}
+        self.dropped: list[str] = []
+        n = len(self.names)
+        self.applied = np.zeros((n, 2))
+        self.seq: dict[str, int] = {}
+
+    # --------------------------------------------------------------- callbacks (never block)
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        self.cmds.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            robot, _ = self.keys.parse(str(sample.key_expr))
+        except ValueError:
+            return
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(robot)  # type: ignore[arg-type]
+            else:
+                self.alive.discard(robot)  # type: ignore[arg-type]
+
+    def alive_agents(self) -> set[str]:
+        with self._alive_lock:
+            return set(self.alive) & set(self.names)
+
+    # --------------------------------------------------------------- publishing
+
+    def _next_seq(self, key: str) -> int:
+        v = self.seq.get(key, 0)
+        self.seq[key] = v + 1
+        return v
+
+    def _publish_state(self, obs) -> None:
+        w = self.world
+        t = w.t
+        pose = w.pose[0]
+        for i, name in enumerate(self.names):
+            x, y, th = (float(v) for v in pose[i])
+            mine = np.flatnonzero(obs.agent == i)
+            readings = [
+                Reading(
+                    neighbor=self.names[int(w.slot_neighbor[i, obs.slot[m]])],
+                    t=t,
+                    range=float(obs.z[m, 0]),
+                    bearing=float(obs.z[m, 1]),
+                )
+                for m in mine
+            ]
+            k_odom, k_obs, k_pose = self._pub[name]
+            u, om = self.applied[i]
+            k_odom.put(CODECS["odom"].encode(Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th)))
+            k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings)))
+            k_pose.put(CODECS["pose"].encode(Pose(robot=name, t=t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")))
+
+    def _decode_twist(self, key: str, payload: bytes):
+        try:
+            robot, kind = self.keys.parse(key)
+        except ValueError:
+            self.rejections.add(key, "bad-key", "not a swarm key")
+            return None, None
+        if robot not in self.index:
+            self.stats["foreign_twists"] += 1
+            self.rejections.add(key, "unknown-robot", f"no simulated robot {robot!r}")
+            return None, None
+        return robot, CODECS["cmd_vel"].decode(payload, key, self.rejections, robot=robot)
+
+    # --------------------------------------------------------------- run
+
+    def run(self, stop: threading.Event, on_step: Callable[[int, float, np.ndarray], None] | None = None) -> SimResult:
+        k = self.keys
+        self._pub = {
+            n: (
+                self.session.declare_publisher(k.odom(n), congestion_control=zenoh.CongestionControl.BLOCK),
+                self.session.declare_publisher(k.obs(n), congestion_control=zenoh.CongestionControl.BLOCK),
+                self.session.declare_publisher(k.pose(n), congestion_control=zenoh.CongestionControl.BLOCK),
+            )
+            for n in self.names
+        }
+        clock = self.session.declare_publisher(k.clock(), congestion_control=zenoh.CongestionControl.BLOCK)
+        cmd_sub = self.session.declare_subscriber(k.every("cmd_vel"), self._on_cmd)
+        alive_sub = self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True)
+        token = self.session.liveliness().declare_token(k.alive("world", "simulator"))
+        steps = int(round((self.s.duration or self.s.scenario.duration) / self.world.cfg.dt))
+        poses = np.empty((steps + 1, len(self.names), 3))
+        poses[0] = self.world.pose[0]
+        t_start = time.monotonic()
+        done = 0
+        try:
+            if self.s.clock == "lockstep":
+                self._wait_for_agents(stop)
+            for step in range(steps):
+                if stop.is_set():
+                    break
+                if self.s.clock == "lockstep":
+                    self._lockstep_step(step, clock, stop)
+                else:
+                    self._realtime_step(step, t_start)
+                poses[step + 1] = self.world.pose[0]
+                done = step + 1
+                self.stats["steps"] = done
+                if on_step is not None:
+                    on_step(done, self.world.t, self.world.pose[0])
+        finally:
+            if self.s.clock == "lockstep":
+                clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=steps + 1, step=steps + 1, dt=self.world.cfg.dt, stop=True)))
+            token.undeclare()
+            alive_sub.undeclare()
+            cmd_sub.undeclare()
+        times = np.arange(done + 1) * self.world.cfg.dt
+        return SimResult(
+            self.names, times, poses[: done + 1], dict(self.stats), self.rejections.by_reason(), list(self.dropped), time.monotonic() - t_start
+        )
+
+    def _wait_for_agents(self, stop: threading.Event) -> None:
+        deadline = time.monotonic() + self.s.wait_agents
+        while not stop.is_set() and time.monotonic() < deadline:
+            if self.alive_agents() >= set(self.names):
+                log.info("all %d agents are up", len(self.names))
+                return
+            time.sleep(0.02)
+        missing = sorted(set(self.names) - self.alive_agents())
+        if missing:
+            log.warning("starting without agents for %s: those robots stand still", ", ".join(missing))
+
+    def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
+        obs = self.world.sense(self.rng)
+        self._publish_state(obs)
+        t = self.world.t
+        clock.put(CODECS["clock"].encode(Tick(t=t, seq=step, step=step, dt=self.world.cfg.dt)))
+        expected = self.alive_agents()
+        got: dict[str, tuple[float, float]] = {}
+        deadline = time.monotonic() + self.s.tick_timeout
+        while expected - got.keys() and not stop.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                key, payload, _ = self.cmds.get(timeout=min(remaining, 0.05))
+            except queue.Empty:
+                # an agent whose token is gone will never answer: drop it now, not at the timeout
+                now_alive = self.alive_agents()
+                for gone in sorted(expected - now_alive - got.keys()):
+                    log.warning("agent %s left at step %d: its robot stops", gone, step)
+                    self.dropped.append(gone)
+                expected &= now_alive | got.keys()
+                continue
+            robot, twist = self._decode_twist(key, payload)
+            if twist is None:
+                continue
+            if twist.tick != step:
+                self.stats["stale_twists"] += 1  # an answer to an older tick (or a real-time twist)
+                continue
+            got[robot] = (twist.u, twist.omega)  # type: ignore[index]
+            self.stats["twists"] += 1
+        self.stats["missing_twists"] += len(expected - got.keys())
+        u = np.array([got.get(n, (0.0, 0.0))[0] for n in self.names])
+        w = np.array([got.get(n, (0.0, 0.0))[1] for n in self.names])
+        self._apply(u, w)
+
+    def _realtime_step(self, step: int, t_start: float) -> None:
+        dt = self.world.cfg.dt
+        target = t_start + step * dt / self.s.speed
+        delay = target - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        if not hasattr(self, "_latest"):
+            self._latest: dict[str, tuple[float, float, float]] = {}
+        while True:
+            try:
+                key, payload, at = self.cmds.get_nowait()
+            except queue.Empty:
+                break
+            robot, twist = self._decode_twist(key, payload)
+            if twist is not None:
+                self._latest[robot] = (twist.u, twist.omega, at)  # type: ignore[index]
+                self.stats["twists"] += 1
+        obs = self.world.sense(self.rng)
+        self._publish_state(obs)
+        now = time.monotonic()
+        u = np.zeros(len(self.names))
+        w = np.zeros(len(self.names))
+        for i, n in enumerate(self.names):
+            cmd = self._latest.get(n)
+            if cmd is None:
+                continue
+            if (now - cmd[2]) * self.s.speed > self.s.cmd_timeout:
+                self.stats["deadman_stops"] += 1
+                continue
+            u[i], w[i] = cmd[0], cmd[1]
+        self._apply(u, w)
+
+    def _apply(self, u: np.ndarray, w: np.ndarray) -> None:
+        su, sw = self.world.cfg.saturation.apply(u, w)
+        self.applied = np.stack([su, sw], axis=-1)
+        self.world.step(u, w)
