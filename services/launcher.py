@@ -57,8 +57,12 @@ def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: P
     ]  # fmt: skip
 
 
-def launch(s: LaunchSettings, stop: threading.Event, progress=None) -> SimResult:
-    """Run the whole swarm; returns the simulator's result. Agents are terminated at the end."""
+def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=None, agent_output=None) -> SimResult:
+    """Run the whole swarm; returns the simulator's result. Agents are terminated at the end.
+
+    progress(step, t, poses): after each step. on_agents(procs): once the agent processes are started.
+    agent_output(robot) -> file object for that agent's stderr and stdout (default: inherited).
+    """
     s.out.mkdir(parents=True, exist_ok=True)
     scenario_file = s.out / "scenario.toml"
     scenario_file.write_text(encode_scenario(s.scenario))
@@ -78,7 +82,14 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None) -> SimResult
             env = dict(os.environ)
             env.setdefault("PYTHONUNBUFFERED", "1")
             for robot in s.scenario.robot_names():
-                procs.append(subprocess.Popen(agent_command(s, robot, endpoint, scenario_file), env=env, stdin=subprocess.DEVNULL))
+                out = agent_output(robot) if agent_output else None
+                procs.append(
+                    subprocess.Popen(
+                        agent_command(s, robot, endpoint, scenario_file), env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out
+                    )
+                )
+            if on_agents is not None:
+                on_agents(procs)
             sim = Simulator(
                 sess,
                 SimulatorSettings(
