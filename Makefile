@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 sim: $(STAMP)
-	$(BIN)/swarm experiment fig6b --runs 100 --out out/sim --trajectories
+	$(BIN)/swarm sim --out out/sim
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -27,6 +27,7 @@ experiment: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/agent_step.py
 	$(BIN)/python bench/reproduction.py
+	$(BIN)/python bench/bus.py
 
 clean:
 	rm -rf $(VENV) out

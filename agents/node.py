@@ -80,7 +80,7 @@ class AgentNode:
         self.fixed_neighbors = s.neighbors is not None
         self.core = AgentCore(s.agent, np.ones((1, max(len(names), 0)), bool) if names else np.zeros((1, 0), bool), distance)
         self.stats = s.stats
-        for k in ("steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks"):
+        for k in ("periods", "steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks"):
             self.stats.setdefault(k, 0)
         self.seq = {"cmd_vel": 0, "belief": 0}
         self._last_u = 0.0
@@ -208,9 +208,10 @@ class AgentNode:
         self._next_status = now + self.s.status_every
         rej = self.rejections.by_reason()
         log.info(
-            "%s: %s steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d",
+            "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d",
             self.robot,
             "final" if final else "status",
+            self.stats["periods"],
             self.stats["steps"],
             self.stats["readings"],
             rej or 0,
@@ -243,6 +244,7 @@ class AgentNode:
             # serve every tick whose inputs are complete, in order
             while ticks and ticks[0].t in odoms and ticks[0].t in obs:
                 tick = ticks.pop(0)
+                self.stats["periods"] += 1
                 self.step(tick.t, odoms.pop(tick.t), obs.pop(tick.t).readings, tick.step)
                 # inputs of ticks that will never be served (a tick lost): forget them
                 for d in (odoms, obs):
@@ -279,6 +281,7 @@ class AgentNode:
             if late > 0:
                 self.stats["missed_periods"] += late
             deadline += (late + 1) * period
+            self.stats["periods"] += 1 + max(late, 0)
             t = now - t0
             if odom is None or now - odom_at > self.s.odom_timeout:
                 if odom is not None:

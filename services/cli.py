@@ -271,6 +271,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         belief_every=args.belief_every,
         neighbors=neighbors,
         formation_distance=distance,
+        status_every=args.status_every,
     )
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
@@ -485,6 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--sigma-range", type=_positive_float, help="range noise of the board [m] (overrides the scenario)")
     a.add_argument("--sigma-bearing", type=_positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
     a.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
+    a.add_argument("--status-every", type=_positive_float, default=10.0, help="log a status line with counters every S seconds (default 10)")
     a.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_arguments(a)
     a.set_defaults(func=cmd_agent)
@@ -505,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--speed", type=_positive_float, default=1.0, help="real-time factor (default 1)")
     sm.add_argument("--cmd-timeout", type=_positive_float, default=0.5, help="deadman: stop a robot whose command is older [s]")
     sm.add_argument("--tick-timeout", type=_positive_float, default=2.0, help="lockstep: longest wait for the agents' twists [s]")
-    sm.add_argument("--wait-agents", type=_nonneg_float, default=20.0, help="lockstep: wait this long for all agents at start [s]")
+    sm.add_argument("--wait-agents", type=_nonneg_float, default=20.0, help="wait this long for all agents to be up before starting [s]; 0: start at once")
     sm.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_arguments(sm)
     sm.set_defaults(func=cmd_simulator)

@@ -37,8 +37,9 @@ class LaunchSettings:
     agent_mode: str = "peer"
     out: Path = Path("out/sim")
     tick_timeout: float = 2.0
-    wait_agents: float = 30.0
+    wait_agents: float = 60.0
     log_level: str = "warning"
+    status_every: float = 10.0
     agent_extra: list[str] = field(default_factory=list)
 
 
@@ -53,6 +54,7 @@ def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: P
         "--mode", s.agent_mode,
         "--connect", endpoint,
         "--log-level", s.log_level,
+        "--status-every", str(s.status_every),
         *s.agent_extra,
     ]  # fmt: skip
 

@@ -62,6 +62,7 @@ class SimResult:
     rejections: dict[str, int] = field(default_factory=dict)
     dropped_agents: list[str] = field(default_factory=list)
     wall_seconds: float = 0.0
+    latency: list[float] = field(default_factory=list)
 
     @property
     def rmse(self) -> np.ndarray:
@@ -87,6 +88,7 @@ class Simulator:
         self._alive_lock = threading.Lock()
         self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists")}
         self.dropped: list[str] = []
+        self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
         self.seq: dict[str, int] = {}
@@ -174,8 +176,9 @@ class Simulator:
         t_start = time.monotonic()
         done = 0
         try:
-            if self.s.clock == "lockstep":
+            if self.s.wait_agents > 0:
                 self._wait_for_agents(stop)
+                t_start = time.monotonic()
             for step in range(steps):
                 if stop.is_set():
                     break
@@ -196,7 +199,14 @@ class Simulator:
             cmd_sub.undeclare()
         times = np.arange(done + 1) * self.world.cfg.dt
         return SimResult(
-            self.names, times, poses[: done + 1], dict(self.stats), self.rejections.by_reason(), list(self.dropped), time.monotonic() - t_start
+            self.names,
+            times,
+            poses[: done + 1],
+            dict(self.stats),
+            self.rejections.by_reason(),
+            list(self.dropped),
+            time.monotonic() - t_start,
+            list(self.latency),
         )
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
@@ -214,6 +224,7 @@ class Simulator:
         obs = self.world.sense(self.rng)
         self._publish_state(obs)
         t = self.world.t
+        t_tick = time.monotonic()
         clock.put(CODECS["clock"].encode(Tick(t=t, seq=step, step=step, dt=self.world.cfg.dt)))
         expected = self.alive_agents()
         got: dict[str, tuple[float, float]] = {}
@@ -223,7 +234,7 @@ class Simulator:
             if remaining <= 0:
                 break
             try:
-                key, payload, _ = self.cmds.get(timeout=min(remaining, 0.05))
+                key, payload, arrived = self.cmds.get(timeout=min(remaining, 0.05))
             except queue.Empty:
                 # an agent whose token is gone will never answer: drop it now, not at the timeout
                 now_alive = self.alive_agents()
@@ -239,6 +250,7 @@ class Simulator:
                 self.stats["stale_twists"] += 1  # an answer to an older tick (or a real-time twist)
                 continue
             got[robot] = (twist.u, twist.omega)  # type: ignore[index]
+            self.latency.append(arrived - t_tick)
             self.stats["twists"] += 1
         self.stats["missing_twists"] += len(expected - got.keys())
         u = np.array([got.get(n, (0.0, 0.0))[0] for n in self.names])

@@ -28,7 +28,7 @@ def _scn(duration: float, **kw: object):
 
 
 def _final_status(log: Path) -> str:
-    lines = [ln for ln in log.read_text().splitlines() if " final steps " in ln]
+    lines = [ln for ln in log.read_text().splitlines() if " final periods " in ln]
     assert lines, f"no final status line in {log}:\n{log.read_text()[-2000:]}"
     return lines[-1]
 

@@ -1,0 +1,166 @@
+"""Benchmarks of the Zenoh runtime, each beside a raw Zenoh figure measured in the same run.
+
+1. Raw Zenoh: a 64-byte put -> callback -> put back -> callback round trip between this process and
+   a pong process, both clients of an embedded router (the topology of ``swarm sim``).
+2. Lockstep steps per second with 4, 16 and 32 agent processes (Bayesian, 512 particles).
+3. Tick published -> twist received latency, p50 and p99 (each agent's whole step included).
+4. Real time: agent processes at the 64 ms period, range-limited graph, and the share of missed
+   periods once every agent is up.
+
+    python bench/bus.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import zenoh
+
+from services.launcher import LaunchSettings, launch
+from services.runtime import free_tcp_port
+from services.scenario import PROFILES, Scenario, WorldSection
+
+
+def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", f'"{mode}"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        c.insert_json5("connect/endpoints", f'["{connect}"]')
+    if listen:
+        c.insert_json5("listen/endpoints", f'["{listen}"]')
+    return c
+
+
+def pong(endpoint: str) -> None:
+    with zenoh.open(_conf("peer", connect=endpoint)) as s:
+        pub = s.declare_publisher("bench/pong")
+        s.declare_subscriber("bench/ping", lambda sample: pub.put(sample.payload))
+        s.liveliness().declare_token("bench/alive/pong")
+        sys.stdin.read()  # until the parent closes our stdin
+
+
+def raw_round_trip(n: int = 2000) -> np.ndarray:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with zenoh.open(_conf("router", listen=endpoint)):
+        proc = subprocess.Popen([sys.executable, __file__, "--pong", endpoint], stdin=subprocess.PIPE)
+        try:
+            with zenoh.open(_conf("peer", connect=endpoint)) as s:
+                got = threading.Event()
+                s.declare_subscriber("bench/pong", lambda sample: got.set())
+                deadline = time.monotonic() + 30
+                while not list(s.liveliness().get("bench/alive/pong")) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                pub = s.declare_publisher("bench/ping")
+                payload = bytes(64)
+                out = []
+                for i in range(n + 100):
+                    got.clear()
+                    t0 = time.perf_counter()
+                    pub.put(payload)
+                    if not got.wait(2.0):
+                        continue
+                    if i >= 100:
+                        out.append(time.perf_counter() - t0)
+                return np.array(out)
+        finally:
+            proc.stdin.close()  # type: ignore[union-attr]
+            proc.wait(timeout=20)
+
+
+def lockstep(n_agents: int, steps: int) -> tuple[float, np.ndarray]:
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=steps * 0.064, world=WorldSection(robots=n_agents))
+    stamps: dict[int, float] = {}
+    with tempfile.TemporaryDirectory() as d:
+        res = launch(LaunchSettings(scenario=scn, out=Path(d)), threading.Event(), progress=lambda k, t, p: stamps.__setitem__(k, time.perf_counter()))
+    k0, k1 = 20, max(stamps)
+    return (k1 - k0) / (stamps[k1] - stamps[k0]), np.array(res.latency)
+
+
+def realtime_scenario(n: int, seed: int = 0) -> Scenario:
+    """n robots on a jittered grid at 1 m spacing; range-limited graph (1.6 m: up to 8 neighbours)."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    ij = np.array([(i % side, i // side) for i in range(n)], float)
+    xy = ij * 1.0 + rng.uniform(-0.15, 0.15, (n, 2))
+    th = rng.uniform(-np.pi, np.pi, n)
+    poses = [(float(x), float(y), float(t)) for (x, y), t in zip(xy, th)]
+    return msgspec.structs.replace(
+        PROFILES["fig6b"],
+        runs=1,
+        world=WorldSection(robots=n, arena=float(side), graph="range", graph_range=1.6, initial_poses=poses),
+    )
+
+
+STATUS = re.compile(r"^(\S+ \S+) swarm\.agent INFO \S+: (?:status|final) periods (\d+), steps \d+, .* missed periods (\d+)")
+
+
+def realtime(n: int, seconds: float) -> tuple[float, int, int]:
+    """(share of missed periods, periods, missed) over the window after every agent logged its first status."""
+    scn = msgspec.structs.replace(realtime_scenario(n), duration=seconds)
+    with tempfile.TemporaryDirectory() as d:
+        logs = {r: open(Path(d) / f"{r}.log", "w") for r in scn.robot_names()}
+        try:
+            launch(
+                LaunchSettings(scenario=scn, clock="realtime", out=Path(d), log_level="info", status_every=2.0),
+                threading.Event(),
+                agent_output=lambda r: logs[r],
+            )
+        finally:
+            for f in logs.values():
+                f.close()
+        series = {}
+        for r in logs:
+            rows = []
+            for line in (Path(d) / f"{r}.log").read_text().splitlines():
+                m = STATUS.match(line)
+                if m:
+                    rows.append((datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp(), int(m.group(2)), int(m.group(3))))
+            series[r] = rows
+    start = max(rows[0][0] for rows in series.values() if rows)  # every agent running by then
+    periods = missed = 0
+    for rows in series.values():
+        after = [row for row in rows if row[0] >= start]
+        if len(after) >= 2:
+            periods += after[-1][1] - after[0][1]
+            missed += after[-1][2] - after[0][2]
+    return missed / max(periods, 1), periods, missed
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer steps and sizes")
+    ap.add_argument("--pong", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.pong:
+        pong(args.pong)
+        return
+    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, zenoh {getattr(zenoh, '__version__', '1.x')}")
+    raw = raw_round_trip(500 if args.quick else 2000)
+    print(f"raw zenoh 64 B round trip through a router (2 hops each way): p50 {np.median(raw) * 1e6:.0f} us, p99 {np.percentile(raw, 99) * 1e6:.0f} us")
+    for n, target in ((4, 200), (16, None), (32, 50)):
+        rate, lat = lockstep(n, 150 if args.quick else 400)
+        t = f" (target >= {target}: {'met' if rate >= target else 'MISSED'})" if target else ""
+        print(
+            f"lockstep, {n:2d} agent processes: {rate:6.1f} steps/s = {rate * 0.064:5.1f}x real time{t}; "
+            f"tick -> twist p50 {np.median(lat) * 1e3:.2f} ms, p99 {np.percentile(lat, 99) * 1e3:.2f} ms "
+            f"(raw round trip p50 {np.median(raw) * 1e3:.2f} ms)"
+        )
+    for n in (16, 32) if args.quick else (16, 32, 64, 96):
+        share, periods, missed = realtime(n, 12.0 if args.quick else 25.0)
+        print(f"real time, {n:3d} agent processes at 64 ms: {100 * share:.2f}% missed periods ({missed} of {periods}) {'OK' if share < 0.01 else 'over 1%'}")
+
+
+if __name__ == "__main__":
+    main()
