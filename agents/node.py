@@ -3,8 +3,11 @@
 Subscribes to ``obs``, ``odom`` (its own robot) and the swarm ``clock``; publishes ``cmd_vel`` and
 ``belief``; declares the liveliness token ``swarm/<swarm>/<robot>/alive/agent``.
 
-Zenoh callbacks only put raw samples on a queue (they must never block); decoding, filtering and
-publishing happen in this process's own loop. Two clocks:
+Readings and odometry land in Zenoh ring channels that this process's own loop drains once per
+step, so a step costs one wake-up, not one per message; a ring never blocks the session, and what
+it overwrites shows up as a gap in the publisher's sequence numbers, which is counted. The clock
+comes through a callback that only puts the raw sample on a queue (callbacks must never block).
+Decoding, filtering and publishing happen in the loop. Two clocks:
 
 - ``realtime``: a control step every ``period`` seconds of wall time on the latest odometry and
   the readings received since the last step; stale readings stop the robot (stop-and-go, per the
@@ -34,6 +37,7 @@ from schemas.messages import Belief, NeighborBelief, Odometry, RangeBearing, Rea
 
 log = logging.getLogger("swarm.agent")
 INBOX_LIMIT = 100_000
+CHANNEL_CAPACITY = 4096
 
 
 @dataclass
@@ -80,9 +84,10 @@ class AgentNode:
         self.fixed_neighbors = s.neighbors is not None
         self.core = AgentCore(s.agent, np.ones((1, max(len(names), 0)), bool) if names else np.zeros((1, 0), bool), distance)
         self.stats = s.stats
-        for k in ("periods", "steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks"):
+        for k in ("periods", "steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks", "seq_gaps"):
             self.stats.setdefault(k, 0)
         self.seq = {"cmd_vel": 0, "belief": 0}
+        self._last_seq: dict[str, int] = {}
         self._last_u = 0.0
         self._last_w = 0.0
 
@@ -98,7 +103,23 @@ class AgentNode:
         return callback
 
     def _decode(self, kind: str, key: str, payload: bytes):
-        return CODECS[kind].decode(payload, key, self.rejections, robot=self.robot if kind != "clock" else None)
+        msg = CODECS[kind].decode(payload, key, self.rejections, robot=self.robot if kind != "clock" else None)
+        if msg is not None:
+            last = self._last_seq.get(kind)
+            if last is not None and msg.seq > last + 1:
+                self.stats["seq_gaps"] += msg.seq - last - 1  # lost or overwritten messages: counted
+            self._last_seq[kind] = msg.seq
+        return msg
+
+    def _drain(self, sub, kind: str):
+        """Decoded messages waiting in a ring channel, oldest first."""
+        while True:
+            sample = sub.try_recv()
+            if sample is None:
+                return
+            msg = self._decode(kind, str(sample.key_expr), sample.payload.to_bytes())
+            if msg is not None:
+                yield msg
 
     def _slot(self, neighbor: str) -> int | None:
         k = self.slots.get(neighbor)
@@ -178,10 +199,9 @@ class AgentNode:
         r = self.robot
         self.cmd_pub = self.session.declare_publisher(k.cmd_vel(r), congestion_control=zenoh.CongestionControl.BLOCK)
         self.belief_pub = self.session.declare_publisher(k.belief(r))
-        subs = [
-            self.session.declare_subscriber(k.obs(r), self._enqueue("obs")),
-            self.session.declare_subscriber(k.odom(r), self._enqueue("odom")),
-        ]
+        self.obs_sub = self.session.declare_subscriber(k.obs(r), zenoh.handlers.RingChannel(CHANNEL_CAPACITY))
+        self.odom_sub = self.session.declare_subscriber(k.odom(r), zenoh.handlers.RingChannel(CHANNEL_CAPACITY))
+        subs = [self.obs_sub, self.odom_sub]
         if self.s.clock == "lockstep":
             subs.append(self.session.declare_subscriber(k.clock(), self._enqueue("clock")))
         # the token goes last: once it is visible, this agent's subscribers exist
@@ -208,7 +228,7 @@ class AgentNode:
         self._next_status = now + self.s.status_every
         rej = self.rejections.by_reason()
         log.info(
-            "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d",
+            "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d, seq gaps %d",
             self.robot,
             "final" if final else "status",
             self.stats["periods"],
@@ -217,6 +237,7 @@ class AgentNode:
             rej or 0,
             self.stats["missed_periods"],
             self.stats["inbox_overflow"],
+            self.stats["seq_gaps"],
         )
 
     def _run_lockstep(self, stop: threading.Event) -> None:
@@ -225,22 +246,22 @@ class AgentNode:
         ticks: list[Tick] = []
         while not stop.is_set():
             try:
-                kind, key, payload = self.inbox.get(timeout=0.1)
+                # a tick waiting for its inputs: poll briefly (they were published before it and are
+                # normally already here); otherwise sleep until the next tick
+                kind, key, payload = self.inbox.get(timeout=0.0005 if ticks else 0.1)
             except queue.Empty:
-                self._status()
-                continue
-            msg = self._decode(kind, key, payload)
-            if msg is None:
-                continue
-            if kind == "odom":
-                odoms[msg.t] = msg
-            elif kind == "obs":
-                obs[msg.t] = msg
-            elif kind == "clock":
-                if msg.stop:
-                    log.info("%s: stop tick at step %d", self.robot, msg.step)
-                    return
-                ticks.append(msg)
+                pass
+            else:
+                tick = self._decode(kind, key, payload)
+                if tick is not None:
+                    if tick.stop:
+                        log.info("%s: stop tick at step %d", self.robot, tick.step)
+                        return
+                    ticks.append(tick)
+            for m in self._drain(self.odom_sub, "odom"):
+                odoms[m.t] = m
+            for m in self._drain(self.obs_sub, "obs"):
+                obs[m.t] = m
             # serve every tick whose inputs are complete, in order
             while ticks and ticks[0].t in odoms and ticks[0].t in obs:
                 tick = ticks.pop(0)
@@ -260,23 +281,14 @@ class AgentNode:
         deadline = t0 + period
         odom: Odometry | None = None
         odom_at = -np.inf
-        readings: list[Reading] = []
         while not stop.is_set():
             timeout = deadline - time.monotonic()
-            if timeout > 0:
-                try:
-                    kind, key, payload = self.inbox.get(timeout=timeout)
-                except queue.Empty:
-                    pass
-                else:
-                    msg = self._decode(kind, key, payload)
-                    if msg is not None:
-                        if kind == "odom":
-                            odom, odom_at = msg, time.monotonic()
-                        elif kind == "obs":
-                            readings.extend(msg.readings)
-                    continue
+            if timeout > 0 and stop.wait(timeout):
+                break
             now = time.monotonic()
+            for m in self._drain(self.odom_sub, "odom"):
+                odom, odom_at = m, now
+            readings = [r for m in self._drain(self.obs_sub, "obs") for r in m.readings]
             late = int((now - deadline) // period)
             if late > 0:
                 self.stats["missed_periods"] += late
@@ -287,9 +299,7 @@ class AgentNode:
                 if odom is not None:
                     self.stats["stale_odom_stops"] += 1
                 self.publish_zero(t)
-                readings.clear()
                 self._status()
                 continue
             self.step(t, odom, readings, None)
-            readings = []
             self._status()
