@@ -37,7 +37,10 @@ def session(opts: ZenohOptions) -> Iterator[zenoh.Session]:
     try:
         yield s
     finally:
-        s.close()
+        try:
+            s.close()
+        except Exception as exc:  # zenoh raises on a close that times out (a machine under heavy load)
+            logging.getLogger("swarm").warning("zenoh session close: %s", str(exc).split("  at ")[0])
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
