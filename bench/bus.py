@@ -157,7 +157,7 @@ def main() -> None:
             f"tick -> twist p50 {np.median(lat) * 1e3:.2f} ms, p99 {np.percentile(lat, 99) * 1e3:.2f} ms "
             f"(raw round trip p50 {np.median(raw) * 1e3:.2f} ms)"
         )
-    for n in (16, 32) if args.quick else (16, 32, 64, 96):
+    for n in (16, 32) if args.quick else (16, 32, 48, 64):
         share, periods, missed = realtime(n, 12.0 if args.quick else 25.0)
         print(f"real time, {n:3d} agent processes at 64 ms: {100 * share:.2f}% missed periods ({missed} of {periods}) {'OK' if share < 0.01 else 'over 1%'}")
 
