@@ -366,6 +366,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         listen=tuple(args.listen),
         out=out,
         log_level=args.log_level,
+        record=Path(args.record) if args.record else None,
     )
     res = launch(settings, stop, progress)
     bar.close()
@@ -389,7 +390,73 @@ def cmd_sim(args: argparse.Namespace) -> int:
         f"rejected payloads {res.rejections or 0}; agents dropped {res.dropped_agents or 'none'}"
     )
     print(f"wrote {out / 'rmse.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}, {out / 'scenario.toml'}")
+    if res.recording is not None:
+        from .recorder import format_stats
+
+        sink, rec = res.recording  # type: ignore[misc]
+        print(format_stats(sink, rec.rejections))
     return 130 if stop.is_set() else 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from .recorder import Recorder, RecorderSettings, format_stats, recover
+    from .runtime import session, setup_logging, stop_on_signals
+    from .zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    if args.recover:
+        broken, fixed = Path(args.recover[0]), Path(args.recover[1])
+        if not broken.exists():
+            raise CLIError(f"no such file: {broken}")
+        n, ch = recover(broken, fixed)
+        print(f"recovered {n} messages on {ch} channels from {broken} into {fixed}")
+        return 0
+    if not args.out:
+        raise CLIError("give the output file: swarm record OUT.mcap (or --recover BROKEN FIXED)")
+    from schemas.keys import Keys
+
+    keys = Keys(args.swarm)
+    settings = RecorderSettings(
+        out=Path(args.out),
+        swarm=args.swarm,
+        keys=list(args.key),
+        manifest={"recorded_by": "swarm record", "swarm": args.swarm, "keys": ",".join(args.key) or keys.all()},
+        split_size=int(args.split_size * 1e6) if args.split_size else None,
+        split_duration=args.split_duration,
+        chunk_seconds=args.chunk_seconds,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        rec = Recorder(sess, settings)
+        print(f"recording {', '.join(args.key) or keys.all()} into {args.out} (Ctrl-C to stop)", flush=True)
+        sink = rec.run(stop)
+    print(format_stats(sink, rec.rejections))
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from .analysis import analyze_file
+
+    out = Path(args.out or Path("out") / (Path(args.input).stem + "-analysis"))
+    if not Path(args.input).exists():
+        raise CLIError(f"no such file: {args.input}")
+    print(analyze_file(Path(args.input), out, recover=args.recover))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+    from .runtime import session, setup_logging, stop_on_signals
+    from .zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    if not Path(args.input).exists():
+        raise CLIError(f"no such file: {args.input}")
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        n = replay(sess, Path(args.input), stop, keys=list(args.key), speed=None if args.as_fast_as_possible else args.speed, loop=args.loop)
+    print(f"replayed {n} messages from {args.input}")
+    return 0
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -533,9 +600,47 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="where the embedded router listens, so outside tools can watch")
     si.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="join an existing router instead of starting one")
     si.add_argument("--out", default="out/sim", metavar="DIR", help="output folder (default out/sim)")
+    si.add_argument("--record", metavar="OUT.mcap", help="record every key of the run into an MCAP file")
     si.add_argument("--quiet", action="store_true", help="no progress bar")
     si.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     si.set_defaults(func=cmd_sim)
+
+    rc = sub.add_parser(
+        "record",
+        help="record the swarm's keys into MCAP (JSON + JSON Schema; Foxglove and the mcap CLI read it)",
+        description="Subscribe to every key of the swarm (or --key expressions) and write MCAP: one channel per key, "
+        "zstd chunks closed every second, message and chunk indexes, a run manifest and per-channel counts and "
+        "sequence gaps. SIGINT/SIGTERM finish the file. --recover rebuilds a file whose recorder was killed.",
+    )
+    rc.add_argument("out", nargs="?", metavar="OUT.mcap")
+    rc.add_argument("--key", action="append", default=[], metavar="EXPR", help="key expression to record (repeatable; default swarm/<swarm>/**)")
+    rc.add_argument("--swarm", default="demo")
+    rc.add_argument("--split-size", type=_positive_float, metavar="MB", help="start a new file after this many megabytes")
+    rc.add_argument("--split-duration", type=_positive_float, metavar="S", help="start a new file after this many seconds")
+    rc.add_argument("--chunk-seconds", type=_positive_float, default=1.0, help="close a chunk at least this often (default 1 s)")
+    rc.add_argument("--recover", nargs=2, metavar=("BROKEN", "FIXED"), help="rewrite the readable part of a broken file")
+    rc.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_arguments(rc)
+    rc.set_defaults(func=cmd_record)
+
+    an = sub.add_parser("analyze", help="RMSE over time, convergence time and plots from a recording's poses",
+                        description="Read the pose channels of a recording: rmse.csv (time,controller,mean,std), summary, paths and RMSE PNGs.")
+    an.add_argument("input", metavar="IN.mcap")
+    an.add_argument("--out", metavar="DIR", help="output folder (default out/<name>-analysis)")
+    an.add_argument("--recover", action="store_true", help="read a file with a missing summary (killed recorder)")
+    an.set_defaults(func=cmd_analyze)
+
+    rp = sub.add_parser("replay", help="republish a recording on its original keys",
+                        description="Republish recorded messages on their original keys with the original timing scaled by --speed. "
+                        "Replaying only obs and odom (--key swarm/demo/*/obs --key swarm/demo/*/odom) drives live agents from a recording.")
+    rp.add_argument("input", metavar="IN.mcap")
+    rp.add_argument("--speed", type=_positive_float, default=1.0, help="time scale (default 1 = recorded timing)")
+    rp.add_argument("--as-fast-as-possible", action="store_true", help="no pacing")
+    rp.add_argument("--key", action="append", default=[], metavar="EXPR", help="only keys matching this expression (repeatable)")
+    rp.add_argument("--loop", action="store_true", help="start again at the end (until interrupted)")
+    rp.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_zenoh_arguments(rp)
+    rp.set_defaults(func=cmd_replay)
 
     sc = sub.add_parser("schema", help="print the JSON Schema of every bus message", description="JSON Schema (2020-12) of each message, by key kind.")
     sc.add_argument("kind", nargs="?", help="one of pose, obs, odom, cmd_vel, belief, clock")

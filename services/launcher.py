@@ -40,6 +40,7 @@ class LaunchSettings:
     wait_agents: float = 60.0
     log_level: str = "warning"
     status_every: float = 10.0
+    record: Path | None = None
     agent_extra: list[str] = field(default_factory=list)
 
 
@@ -79,8 +80,13 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
         router.__enter__()
         sim_opts = ZenohOptions(mode="peer", connect=(endpoint,))
     procs: list[subprocess.Popen] = []
+    rec_thread = None
+    rec_stop = threading.Event()
+    rec_box: dict = {}
     try:
         with session(sim_opts) as sess:
+            if s.record is not None:
+                rec_thread = _start_recorder(s, sess, rec_stop, rec_box)
             env = dict(os.environ)
             env.setdefault("PYTHONUNBUFFERED", "1")
             for robot in s.scenario.robot_names():
@@ -105,11 +111,63 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
             )
             watcher = threading.Thread(target=_watch_agents, args=(procs, stop), daemon=True)
             watcher.start()
-            return sim.run(stop, on_step=progress)
+            result = sim.run(stop, on_step=progress)
+            _terminate(procs)  # the agents' last zero twists are still recorded
+            if rec_thread is not None:
+                rec_stop.set()
+                rec_thread.join()
+                result.recording = rec_box.get("sink"), rec_box.get("recorder")
+            return result
     finally:
         _terminate(procs)
+        if rec_thread is not None and rec_thread.is_alive():
+            rec_stop.set()
+            rec_thread.join()
         if router is not None:
             router.__exit__(None, None, None)
+
+
+def run_manifest(s: LaunchSettings) -> dict[str, str]:
+    """What a recording needs to say about its run."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("bayesian-rendezvous-swarm")
+    except PackageNotFoundError:
+        ver = "unknown"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    from schemas.keys import Keys
+
+    keys = Keys(s.swarm)
+    return {
+        "project_version": ver,
+        "git_commit": commit or "unavailable",
+        "scenario_toml": encode_scenario(s.scenario),
+        "seed": str(s.scenario.seed),
+        "noise": repr(s.scenario.noise_model().covariance),
+        "controllers": s.controller,
+        "clock": s.clock,
+        "robots": ",".join(s.scenario.robot_names()),
+        "key_map": "; ".join(f"{k}={keys.robot('ROBOT', k) if k != 'clock' else keys.clock()}" for k in ("pose", "obs", "odom", "cmd_vel", "belief", "clock")),
+    }
+
+
+def _start_recorder(s: LaunchSettings, sess, stop: threading.Event, box: dict) -> threading.Thread:
+    from .recorder import Recorder, RecorderSettings
+
+    rec = Recorder(sess, RecorderSettings(out=Path(s.record), swarm=s.swarm, manifest=run_manifest(s)))  # type: ignore[arg-type]
+    box["recorder"] = rec
+
+    def run() -> None:
+        box["sink"] = rec.run(stop)
+
+    t = threading.Thread(target=run, name="recorder", daemon=True)
+    t.start()
+    rec.ready.wait(10)
+    return t
 
 
 def _watch_agents(procs: list[subprocess.Popen], stop: threading.Event) -> None:

@@ -63,6 +63,7 @@ class SimResult:
     dropped_agents: list[str] = field(default_factory=list)
     wall_seconds: float = 0.0
     latency: list[float] = field(default_factory=list)
+    recording: object = None  # (McapSink, Recorder) when `swarm sim --record` recorded the run
 
     @property
     def rmse(self) -> np.ndarray:
@@ -142,6 +143,12 @@ class Simulator:
             k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings)))
             k_pose.put(CODECS["pose"].encode(Pose(robot=name, t=t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")))
 
+    def _publish_poses(self) -> None:
+        w = self.world
+        for i, name in enumerate(self.names):
+            x, y, th = (float(v) for v in w.pose[0, i])
+            self._pub[name][2].put(CODECS["pose"].encode(Pose(robot=name, t=w.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")))
+
     def _decode_twist(self, key: str, payload: bytes):
         try:
             robot, kind = self.keys.parse(key)
@@ -191,9 +198,11 @@ class Simulator:
                 self.stats["steps"] = done
                 if on_step is not None:
                     on_step(done, self.world.t, self.world.pose[0])
+            # the pose after the last step, so a recording holds the whole trajectory
+            self._publish_poses()
         finally:
             if self.s.clock == "lockstep":
-                clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=steps + 1, step=steps + 1, dt=self.world.cfg.dt, stop=True)))
+                clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=steps, step=steps, dt=self.world.cfg.dt, stop=True)))
             token.undeclare()
             alive_sub.undeclare()
             cmd_sub.undeclare()

@@ -1,0 +1,57 @@
+"""``swarm analyze``: the paper's metric from a recording's ground-truth poses."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.core.world import pairwise_rmse
+
+from .mcap_io import MANIFEST, read_metadata, read_records
+
+
+def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], NDArray, NDArray]:
+    """(robots, times (T,), poses (T, N, 3)) at the instants every robot's pose was recorded."""
+    per: dict[str, dict[float, tuple[float, float, float]]] = {}
+    for r in read_records(path, recover=recover):
+        if not r.topic.endswith("/pose") or not r.schema.endswith("Pose"):
+            continue
+        d = r.data
+        per.setdefault(d["robot"], {})[float(d["t"])] = (d["x"], d["y"], d["theta"])
+    if len(per) < 2:
+        raise ValueError(f"{path}: needs the poses of at least 2 robots, found {len(per)}")
+    robots = sorted(per, key=lambda n: (len(n), n))
+    common = sorted(set.intersection(*(set(v) for v in per.values())))
+    poses = np.array([[per[n][t] for n in robots] for t in common], dtype=float)
+    return robots, np.array(common), poses
+
+
+def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
+    from .plots import plot_rmse, plot_trajectories
+
+    robots, times, poses = poses_from_recording(path, recover)
+    meta = read_metadata(path, recover=recover).get(MANIFEST, {})
+    label = meta.get("controllers", "recorded")
+    rmse = pairwise_rmse(poses)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "rmse.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time", "controller", "mean", "std"])
+        for t, r in zip(times, rmse):
+            w.writerow([f"{t:.3f}", label, f"{r:.6f}", "0.000000"])
+    below = np.flatnonzero(rmse < 0.2)
+    conv = f"{times[below[0]]:.2f} s" if below.size else "never"
+    plot_rmse(times, {label: rmse[None]}, out / "rmse.png", title=f"{path.name}: RMSE")
+    plot_trajectories({label: poses}, out / "trajectories.png", 3.0, title=f"{path.name}: paths")
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["robots", "samples", "t_start", "t_end", "rmse_start", "rmse_end", "t_below_0.2m"])
+        w.writerow([len(robots), len(times), f"{times[0]:.3f}", f"{times[-1]:.3f}", f"{rmse[0]:.6f}", f"{rmse[-1]:.6f}", conv])
+    return (
+        f"{path}: {len(robots)} robots ({', '.join(robots)}), {len(times)} pose samples from {times[0]:.2f} to {times[-1]:.2f} s\n"
+        f"RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below 0.2 m {'at ' + conv if below.size else 'never'}\n"
+        f"wrote {out / 'rmse.csv'}, {out / 'summary.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}"
+    )

@@ -1,0 +1,225 @@
+"""``swarm record``: every key of a swarm (or the given key expressions) into MCAP.
+
+Zenoh callbacks only queue the raw sample and its receive time; the recorder's own loop decodes
+(the same validating codecs as every service), converts to JSON and writes. Bad payloads are
+counted and reported, never written as if valid. Chunks are closed on size *and* every
+``chunk_seconds`` seconds, so a recorder killed with SIGKILL loses at most that last second
+(``swarm record --recover`` rebuilds the file's index). Per-channel message counts and sequence
+gaps go into a ``recorder-stats`` metadata record at the end of each file and are printed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+import zenoh
+from mcap.writer import CompressionType, IndexType, Writer
+
+from schemas.codec import CODECS, Rejections
+from schemas.keys import Keys
+
+from .mcap_io import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, MANIFEST, STATS, TF_TOPIC, frame_transform, schema_bytes, schema_name, to_ns
+
+log = logging.getLogger("swarm.record")
+_json = msgspec.json.Encoder()
+
+
+@dataclass
+class ChannelStats:
+    messages: int = 0
+    gaps: int = 0
+    last_seq: int | None = None
+
+
+@dataclass
+class RecorderSettings:
+    out: Path
+    swarm: str = "demo"
+    keys: list[str] = field(default_factory=list)  # key expressions; default: the whole swarm
+    manifest: dict[str, str] = field(default_factory=dict)
+    chunk_seconds: float = 1.0
+    chunk_size: int = 1 << 20
+    split_size: int | None = None  # bytes
+    split_duration: float | None = None  # seconds
+    foxglove: bool = True
+
+
+class McapSink:
+    """One MCAP file (or a series, when splitting) with lazily registered channels."""
+
+    def __init__(self, s: RecorderSettings) -> None:
+        self.s = s
+        self.index = 0
+        self.files: list[Path] = []
+        self.total: dict[str, ChannelStats] = {}
+        self._open()
+
+    def _path(self) -> Path:
+        if self.s.split_size is None and self.s.split_duration is None:
+            return self.s.out
+        return self.s.out.with_name(f"{self.s.out.stem}_{self.index:04d}{self.s.out.suffix or '.mcap'}")
+
+    def _open(self) -> None:
+        path = self._path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(path, "wb")
+        self.files.append(path)
+        self.w = Writer(self.f, chunk_size=self.s.chunk_size, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        self.w.start(profile="", library="bayesian-rendezvous-swarm")
+        self.w.add_metadata(MANIFEST, {k: str(v) for k, v in self.s.manifest.items()})
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.stats: dict[str, ChannelStats] = {}
+        self.opened = time.monotonic()
+        self.last_flush = self.opened
+
+    def _channel(self, topic: str, kind: str) -> int:
+        cid = self.channels.get(topic)
+        if cid is None:
+            if kind not in self.schemas:
+                if kind == "tf":
+                    self.schemas[kind] = self.w.register_schema(FOXGLOVE_TF, "jsonschema", json.dumps(FOXGLOVE_FRAME_TRANSFORMS_SCHEMA).encode())
+                else:
+                    self.schemas[kind] = self.w.register_schema(schema_name(kind), "jsonschema", schema_bytes(kind))
+            cid = self.channels[topic] = self.w.register_channel(topic, "json", self.schemas[kind])
+        return cid
+
+    def write(self, topic: str, kind: str, data: bytes, log_time: int, publish_time: int, seq: int) -> None:
+        self.w.add_message(self._channel(topic, kind), log_time=log_time, data=data, publish_time=publish_time, sequence=seq)
+        for table in (self.stats, self.total):
+            st = table.setdefault(topic, ChannelStats())
+            st.messages += 1
+            if kind != "tf":
+                if st.last_seq is not None and seq > st.last_seq + 1:
+                    st.gaps += seq - st.last_seq - 1
+                st.last_seq = seq
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        if now - self.last_flush >= self.s.chunk_seconds:
+            self.w.flush()  # closes the chunk in progress: what is flushed survives a SIGKILL
+            self.last_flush = now
+        too_big = self.s.split_size is not None and self.f.tell() >= self.s.split_size
+        too_old = self.s.split_duration is not None and now - self.opened >= self.s.split_duration
+        if too_big or too_old:
+            self._close()
+            self.index += 1
+            self._open()
+
+    def _close(self) -> None:
+        self.w.add_metadata(STATS, _stats_metadata(self.stats))
+        self.w.finish()
+        self.f.close()
+
+    def close(self) -> None:
+        self._close()
+
+
+def _stats_metadata(stats: dict[str, ChannelStats]) -> dict[str, str]:
+    return {topic: json.dumps({"messages": st.messages, "gaps": st.gaps}) for topic, st in sorted(stats.items())}
+
+
+class Recorder:
+    def __init__(self, session: zenoh.Session, s: RecorderSettings) -> None:
+        self.session = session
+        self.s = s
+        self.keys = Keys(s.swarm)
+        self.q: queue.Queue[tuple[str, bytes, int]] = queue.Queue()
+        self.rejections = Rejections()
+        self.ready = threading.Event()
+        self.sink: McapSink | None = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def run(self, stop: threading.Event, drain_seconds: float = 0.3) -> McapSink:
+        exprs = self.s.keys or [self.keys.all()]
+        subs = [self.session.declare_subscriber(e, self._on_sample) for e in exprs]
+        self.sink = sink = McapSink(self.s)
+        self.ready.set()
+        try:
+            while not stop.is_set():
+                self._drain(sink, timeout=0.05)
+                sink.tick()
+            # what is already on its way still counts
+            deadline = time.monotonic() + drain_seconds
+            while time.monotonic() < deadline:
+                self._drain(sink, timeout=0.05)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            self._drain(sink, timeout=0.0)
+            sink.close()
+        return sink
+
+    def _drain(self, sink: McapSink, timeout: float) -> None:
+        try:
+            item = self.q.get(timeout=timeout) if timeout > 0 else self.q.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._write(sink, *item)
+            try:
+                item = self.q.get_nowait()
+            except queue.Empty:
+                return
+
+    def _write(self, sink: McapSink, key: str, payload: bytes, log_time: int) -> None:
+        try:
+            robot, kind = self.keys.parse(key)
+        except ValueError:
+            self.rejections.add(key, "unknown-key", "not a swarm data key")
+            return
+        if kind not in CODECS:
+            return
+        msg = CODECS[kind].decode(payload, key, self.rejections, robot=robot)
+        if msg is None:
+            return
+        sink.write(key, kind, _json.encode(msg), log_time, to_ns(msg.t), msg.seq)
+        if kind == "pose" and self.s.foxglove:
+            tf = frame_transform(msg.robot, msg.t, msg.x, msg.y, msg.theta)
+            sink.write(TF_TOPIC, "tf", json.dumps(tf).encode(), log_time, to_ns(msg.t), 0)
+
+
+def format_stats(sink: McapSink, rejections: Rejections) -> str:
+    lines = [f"recorded {sum(s.messages for s in sink.total.values())} messages on {len(sink.total)} channels into {', '.join(map(str, sink.files))}"]
+    for topic, st in sorted(sink.total.items()):
+        lines.append(f"  {topic}: {st.messages} messages, {st.gaps} sequence gaps")
+    rej = rejections.by_reason()
+    lines.append(f"rejected payloads: {rej or 0}")
+    return "\n".join(lines)
+
+
+def recover(broken: Path, fixed: Path) -> tuple[int, int]:
+    """Rewrite every complete record of ``broken`` into a well-formed ``fixed``; (messages, channels)."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    n = 0
+    with open(broken, "rb") as src, open(fixed, "wb") as dst:
+        w = Writer(dst, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        w.start(profile="", library="bayesian-rendezvous-swarm (recovered)")
+        schema_map: dict[int, int] = {}
+        channel_map: dict[int, int] = {}
+        try:
+            for rec in StreamReader(src, skip_magic=False).records:
+                if isinstance(rec, Schema) and rec.id not in schema_map:
+                    schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel) and rec.id not in channel_map:
+                    channel_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schema_map.get(rec.schema_id, 0), rec.metadata)
+                elif isinstance(rec, Message) and rec.channel_id in channel_map:
+                    w.add_message(channel_map[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                    n += 1
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, dict(rec.metadata))
+        except Exception as exc:  # the truncated tail
+            log.info("recover: stopped at a truncated record (%s)", type(exc).__name__)
+        w.finish()
+    return n, len(channel_map)
