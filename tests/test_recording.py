@@ -1,0 +1,182 @@
+"""MCAP recording end to end: a recorded lockstep run read back with the mcap reader, schemas validated,
+a recorder killed with SIGKILL and recovered, analysis and replay checked against the live run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import jsonschema
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from services.analysis import analyze_file, poses_from_recording
+from services.launcher import LaunchSettings, launch
+from services.mcap_io import MANIFEST, STATS, JsonDecoderFactory, read_metadata, read_records
+from services.recorder import Recorder, RecorderSettings
+from services.replay import replay
+from services.runtime import free_tcp_port
+from services.scenario import PROFILES
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("rec")
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=12.0)
+    res = launch(LaunchSettings(scenario=scn, out=out, record=out / "run.mcap"), threading.Event())
+    return out, res
+
+
+def test_every_published_message_is_in_the_file(recorded) -> None:
+    out, res = recorded
+    per_topic: dict[str, list[int]] = {}
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes, "chunk indexes written"
+        for schema, channel, message in reader.iter_messages():
+            if channel.topic != "/tf":
+                per_topic.setdefault(channel.topic, []).append(message.sequence)
+    names = res.names
+    expected = {f"swarm/demo/{r}/{k}" for r in names for k in ("pose", "obs", "odom", "cmd_vel", "belief")} | {"swarm/demo/clock"}
+    assert set(per_topic) == expected
+    steps = res.poses.shape[0] - 1
+    for topic, seqs in per_topic.items():
+        # seq starts at 0 and counts up by one per publication: a complete recording is 0..n-1, in order
+        assert seqs == list(range(len(seqs))), topic
+    for r in names:
+        assert len(per_topic[f"swarm/demo/{r}/pose"]) == steps + 1
+        assert len(per_topic[f"swarm/demo/{r}/obs"]) == steps
+        assert len(per_topic[f"swarm/demo/{r}/cmd_vel"]) == steps + 1  # one per tick and the zero twist at exit
+    assert len(per_topic["swarm/demo/clock"]) == steps + 1  # ticks and the stop tick
+    stats = read_metadata(out / "run.mcap")[STATS]
+    assert all(json.loads(v)["gaps"] == 0 for v in stats.values())
+    assert json.loads(stats["swarm/demo/r0/pose"])["messages"] == steps + 1
+    manifest = read_metadata(out / "run.mcap")[MANIFEST]
+    assert manifest["seed"] == "0" and "[noise]" in manifest["scenario_toml"] and manifest["controllers"] == "bayesian"
+
+
+def test_schemas_are_valid_and_every_message_validates(recorded) -> None:
+    out, _ = recorded
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        validators = {}
+        for sid, schema in summary.schemas.items():
+            assert schema.encoding == "jsonschema"
+            doc = json.loads(schema.data)
+            assert doc["type"] == "object"
+            jsonschema.Draft202012Validator.check_schema(doc)
+            validators[sid] = jsonschema.Draft202012Validator(doc)
+        names = {s.name for s in summary.schemas.values()}
+        assert "foxglove.FrameTransforms" in names and "swarm.Pose" in names
+        n = 0
+        for schema, channel, message in reader.iter_messages():
+            validators[schema.id].validate(json.loads(message.data))
+            n += 1
+        assert n > 1000
+
+
+def test_analyze_gives_the_live_runs_rmse(recorded, tmp_path: Path) -> None:
+    out, res = recorded
+    analyze_file(out / "run.mcap", tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "rmse.csv")))
+    assert set(rows[0]) == {"time", "controller", "mean", "std"}
+    np.testing.assert_allclose([float(r["mean"]) for r in rows], res.rmse, atol=1e-6)
+    np.testing.assert_allclose([float(r["time"]) for r in rows], res.times, atol=1e-3)
+    _, _, poses = poses_from_recording(out / "run.mcap")
+    np.testing.assert_array_equal(poses, res.poses)  # JSON keeps every bit of a float64
+
+
+def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path) -> None:
+    out, _ = recorded
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+
+    def client() -> zenoh.Session:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", f'["{endpoint}"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        return zenoh.open(c)
+
+    with zenoh.open(conf), client() as rec_s, client() as pub_s:
+        stop = threading.Event()
+        rec = Recorder(rec_s, RecorderSettings(out=tmp_path / "again.mcap"))
+        box = {}
+        th = threading.Thread(target=lambda: box.setdefault("sink", rec.run(stop, drain_seconds=1.0)))
+        th.start()
+        rec.ready.wait(5)
+        time.sleep(0.5)
+        n = replay(pub_s, out / "run.mcap", threading.Event(), speed=None)
+        time.sleep(0.5)
+        stop.set()
+        th.join()
+    original = Counter((r.topic, json.dumps(r.data, sort_keys=True)) for r in read_records(out / "run.mcap") if r.topic != "/tf")
+    again = Counter((r.topic, json.dumps(r.data, sort_keys=True)) for r in read_records(tmp_path / "again.mcap") if r.topic != "/tf")
+    assert n == sum(original.values())
+    assert again == original
+
+
+def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    broken = tmp_path / "broken.mcap"
+    try:
+        assert "listening" in router.stdout.readline()  # type: ignore[union-attr]
+        rec = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "record", str(broken), "--connect", endpoint, "--mode", "client"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )  # fmt: skip
+        assert "recording" in rec.stdout.readline()  # type: ignore[union-attr]
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", f'["{endpoint}"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        from schemas.codec import encode
+        from schemas.messages import Pose
+
+        sent_at: list[float] = []
+        with zenoh.open(c) as s:
+            time.sleep(0.5)
+            pub = s.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
+            t_end = time.monotonic() + 3.5
+            seq = 0
+            while time.monotonic() < t_end:
+                pub.put(encode(Pose(robot="r0", t=seq * 0.01, seq=seq, x=float(seq), y=0.0, theta=0.0)))
+                sent_at.append(time.monotonic())
+                seq += 1
+                time.sleep(0.002)
+            kill_at = time.monotonic()
+            rec.send_signal(signal.SIGKILL)
+            rec.wait(timeout=10)
+    finally:
+        router.send_signal(signal.SIGINT)
+        router.wait(timeout=20)
+    with pytest.raises(Exception):
+        with open(broken, "rb") as f:  # the seeking reader needs the summary a killed writer never wrote
+            list(make_reader(f).iter_messages())
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "record", "--recover", str(broken), str(fixed)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    seqs = [rec.sequence for rec in read_records(fixed) if rec.topic != "/tf"]
+    # a prefix of what was sent, without holes, reaching at least what was sent more than a chunk period
+    # (1 s, plus scheduling slack) before the kill
+    assert seqs == list(range(len(seqs)))
+    before = sum(1 for t in sent_at if t < kill_at - 1.6)
+    assert len(seqs) >= before, (len(seqs), before, len(sent_at))
+    assert [rr.sequence for rr in read_records(broken, recover=True) if rr.topic != "/tf"] == seqs
