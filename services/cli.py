@@ -444,6 +444,25 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_refilter(args: argparse.Namespace) -> int:
+    from .refilter import refilter
+
+    if not Path(args.input).exists():
+        raise CLIError(f"no such file: {args.input}")
+    try:
+        particles = [int(p) for p in args.particles.split(",")]
+    except ValueError:
+        raise CLIError(f"--particles expects comma-separated integers, got {args.particles!r}") from None
+    if any(p < 1 for p in particles):
+        raise CLIError("--particles must be positive")
+    out = Path(args.out or Path("out") / (Path(args.input).stem + "-refilter"))
+    try:
+        print(refilter(Path(args.input), args.controller, particles, out, seed=args.seed))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import replay
     from .runtime import session, setup_logging, stop_on_signals
@@ -641,6 +660,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     add_zenoh_arguments(rp)
     rp.set_defaults(func=cmd_replay)
+
+    rf = sub.add_parser("refilter", help="re-run a recording's readings through other filters, side by side",
+                        description="Run the agent core offline over each robot's recorded readings and odometry for every variant, "
+                        "and report each variant's estimate error against the recorded poses and its commands against the recorded ones.")
+    rf.add_argument("input", metavar="IN.mcap")
+    rf.add_argument("--controller", type=_controllers, default=["bayesian", "motion", "ukf"], help="comma-separated (default bayesian,motion,ukf)")
+    rf.add_argument("--particles", default="512", help="comma-separated particle counts for bayesian (default 512)")
+    rf.add_argument("--seed", type=int, help="seed of the filters' streams (default: the recording's)")
+    rf.add_argument("--out", metavar="DIR", help="output folder (default out/<name>-refilter)")
+    rf.set_defaults(func=cmd_refilter)
 
     sc = sub.add_parser("schema", help="print the JSON Schema of every bus message", description="JSON Schema (2020-12) of each message, by key kind.")
     sc.add_argument("kind", nargs="?", help="one of pose, obs, odom, cmd_vel, belief, clock")

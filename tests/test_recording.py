@@ -180,3 +180,24 @@ def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
     before = sum(1 for t in sent_at if t < kill_at - 1.6)
     assert len(seqs) >= before, (len(seqs), before, len(sent_at))
     assert [rr.sequence for rr in read_records(broken, recover=True) if rr.topic != "/tf"] == seqs
+
+
+def test_refilter_reproduces_the_recorded_filter_and_compares_others(recorded, tmp_path: Path) -> None:
+    from services.refilter import load_recording, refilter, run_variant
+
+    out, res = recorded
+    rec = load_recording(out / "run.mcap")
+    same = run_variant(rec, "bayesian", 512, seed=0)
+    # the live agents' own filter, stream and slot order: exactly the recorded commands
+    assert np.nanmax(np.abs(same.du)) == 0.0 and np.nanmax(np.abs(same.dw)) == 0.0
+    other = run_variant(rec, "motion", 512, seed=0)
+    assert np.nanmax(np.abs(other.du)) > 0.01
+    # estimates are compared with the recorded ground truth: errors are finite, positive and below the arena
+    late = same.times > 4.0
+    assert np.all(np.isfinite(same.error[late])) and 0 < np.nanmean(same.error) < 1.5
+    text = refilter(out / "run.mcap", ["bayesian", "motion", "ukf"], [128, 512], tmp_path)
+    assert "bayesian/128" in text and "bayesian/512" in text and "ukf" in text
+    rows = list(csv.DictReader(open(tmp_path / "refilter.csv")))
+    assert [r["variant"] for r in rows] == ["bayesian/128", "bayesian/512", "motion", "ukf"]
+    assert float(rows[1]["rms_du_mps"]) == 0.0
+    assert (tmp_path / "refilter.png").stat().st_size > 0
