@@ -17,7 +17,13 @@ $(STAMP): pyproject.toml | $(BIN)/python
 sim: $(STAMP)
 	$(BIN)/swarm sim --out out/sim
 
-test: $(STAMP)
+JS := tests/js/node_modules/.installed
+
+$(JS): tests/js/package.json tests/js/package-lock.json
+	npm ci --prefix tests/js --no-audit --no-fund --silent
+	touch $(JS)
+
+test: $(STAMP) $(JS)
 	$(BIN)/python -m pytest -q
 
 experiment: $(STAMP)

@@ -201,3 +201,19 @@ def test_refilter_reproduces_the_recorded_filter_and_compares_others(recorded, t
     assert [r["variant"] for r in rows] == ["bayesian/128", "bayesian/512", "motion", "ukf"]
     assert float(rows[1]["rms_du_mps"]) == 0.0
     assert (tmp_path / "refilter.png").stat().st_size > 0
+
+
+def test_the_typescript_reference_reader_counts_the_same_messages(recorded) -> None:
+    """A reader that is not our Python dependency: @mcap/core under node (installed by `make test`)."""
+    import shutil
+
+    out, _ = recorded
+    node = shutil.which("node")
+    assert node, "node is needed for this cross-check (make test installs tests/js)"
+    js = Path(__file__).parent / "js"
+    r = subprocess.run([node, str(js / "count.mjs"), str(out / "run.mcap")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    theirs = json.loads(r.stdout)
+    ours = Counter(rec.topic for rec in read_records(out / "run.mcap"))
+    assert theirs["footer"] is True
+    assert theirs["counts"] == dict(ours)
