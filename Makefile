@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/agent_step.py
 	$(BIN)/python bench/reproduction.py
 	$(BIN)/python bench/bus.py
+	$(BIN)/python bench/recorder.py
 
 clean:
 	rm -rf $(VENV) out
