@@ -29,34 +29,37 @@ def _controllers(text: str) -> list[str]:
     return names
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+def _number(convert, ok, what: str):
+    """An argparse type: ``convert`` the text, then require ``ok`` of the value, else say ``what`` was expected."""
+
+    def parse(text: str):
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (v > 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
+_positive_float = _number(float, lambda v: v > 0 and np.isfinite(v), "a positive number")
+_nonneg_float = _number(float, lambda v: v >= 0 and np.isfinite(v), "a number >= 0")
 
 
-def _nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (v >= 0 and np.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
+def _add_log_level(p: argparse.ArgumentParser, default: str = "info") -> None:
+    p.add_argument("--log-level", default=default, choices=("debug", "info", "warning", "error"), help=f"(default {default})")
+
+
+def _revalidated(scn: Scenario, changes: dict[str, object]) -> Scenario:
+    """Apply command-line overrides, then decode again so they obey the same constraints as a file."""
+    if not changes:
+        return scn
+    from .scenario import decode_scenario
+
+    return decode_scenario(encode_scenario(msgspec.structs.replace(scn, **changes)), "command line")
 
 
 def _resolve_scenario(args: argparse.Namespace) -> Scenario:
@@ -82,13 +85,7 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
         agent_changes["walk_sigma"] = args.walk_sigma
     if agent_changes:
         changes["agent"] = msgspec.structs.replace(scn.agent, **agent_changes)
-    if changes:
-        scn = msgspec.structs.replace(scn, **changes)
-        # re-validate through the decoder so overrides obey the same constraints as files
-        from .scenario import decode_scenario
-
-        scn = decode_scenario(encode_scenario(scn), "command line")
-    return scn
+    return _revalidated(scn, changes)
 
 
 # ---------------------------------------------------------------- experiment
@@ -336,10 +333,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         changes["seed"] = args.seed
     if args.robots is not None:
         changes["world"] = msgspec.structs.replace(scn.world, robots=args.robots)
-    scn = msgspec.structs.replace(scn, **changes)
-    from .scenario import decode_scenario
-
-    scn = decode_scenario(encode_scenario(scn), "command line")
+    scn = _revalidated(scn, changes)
     controller = args.controller[0] if args.controller else "bayesian"
     out = Path(args.out)
     clock = "realtime" if args.realtime else "lockstep"
@@ -573,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--sigma-bearing", type=_positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
     a.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
     a.add_argument("--status-every", type=_positive_float, default=10.0, help="log a status line with counters every S seconds (default 10)")
-    a.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_log_level(a, "info")
     add_zenoh_arguments(a)
     a.set_defaults(func=cmd_agent)
 
@@ -594,13 +588,13 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--cmd-timeout", type=_positive_float, default=0.5, help="deadman: stop a robot whose command is older [s]")
     sm.add_argument("--tick-timeout", type=_positive_float, default=2.0, help="lockstep: longest wait for the agents' twists [s]")
     sm.add_argument("--wait-agents", type=_nonneg_float, default=20.0, help="wait this long for all agents to be up before starting [s]; 0: start at once")
-    sm.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_log_level(sm, "info")
     add_zenoh_arguments(sm)
     sm.set_defaults(func=cmd_simulator)
 
     r = sub.add_parser("router", help="run an embedded Zenoh router (no zenohd needed)",
                        description="A Zenoh router in this process, e.g. swarm router --listen tcp/127.0.0.1:7447.")
-    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_log_level(r, "info")
     add_zenoh_arguments(r, default_mode="router")
     r.set_defaults(func=cmd_router)
 
@@ -621,7 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--out", default="out/sim", metavar="DIR", help="output folder (default out/sim)")
     si.add_argument("--record", metavar="OUT.mcap", help="record every key of the run into an MCAP file")
     si.add_argument("--quiet", action="store_true", help="no progress bar")
-    si.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    _add_log_level(si, "warning")
     si.set_defaults(func=cmd_sim)
 
     rc = sub.add_parser(
@@ -638,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--split-duration", type=_positive_float, metavar="S", help="start a new file after this many seconds")
     rc.add_argument("--chunk-seconds", type=_positive_float, default=1.0, help="close a chunk at least this often (default 1 s)")
     rc.add_argument("--recover", nargs=2, metavar=("BROKEN", "FIXED"), help="rewrite the readable part of a broken file")
-    rc.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_log_level(rc, "info")
     add_zenoh_arguments(rc)
     rc.set_defaults(func=cmd_record)
 
@@ -657,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--as-fast-as-possible", action="store_true", help="no pacing")
     rp.add_argument("--key", action="append", default=[], metavar="EXPR", help="only keys matching this expression (repeatable)")
     rp.add_argument("--loop", action="store_true", help="start again at the end (until interrupted)")
-    rp.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_log_level(rp, "info")
     add_zenoh_arguments(rp)
     rp.set_defaults(func=cmd_replay)
 
