@@ -32,12 +32,6 @@ class Observations:
     def empty(cls) -> "Observations":
         return cls(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 2)))
 
-    @classmethod
-    def from_mask(cls, mask: NDArray[np.bool_], z: NDArray) -> "Observations":
-        """From a (A, K) mask of slots observed this step and readings z (A, K, 2)."""
-        a, k = np.nonzero(mask)
-        return cls(a, k, np.asarray(z)[a, k])
-
     def __len__(self) -> int:
         return int(self.agent.shape[0])
 

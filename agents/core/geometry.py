@@ -27,9 +27,3 @@ def to_local(dx: NDArray, dy: NDArray, theta: NDArray) -> tuple[NDArray, NDArray
     """
     c, s = np.cos(theta), np.sin(theta)
     return c * dx + s * dy, -s * dx + c * dy
-
-
-def to_world(px: NDArray, py: NDArray, theta: NDArray) -> tuple[NDArray, NDArray]:
-    """Rotate robot-frame offsets (px, py) [m] into the world frame: ``R(theta) @ [px, py]``."""
-    c, s = np.cos(theta), np.sin(theta)
-    return c * px - s * py, s * px + c * py
