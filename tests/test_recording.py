@@ -217,3 +217,47 @@ def test_the_typescript_reference_reader_counts_the_same_messages(recorded) -> N
     ours = Counter(rec.topic for rec in read_records(out / "run.mcap"))
     assert theirs["footer"] is True
     assert theirs["counts"] == dict(ours)
+
+
+def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+
+    def conf(mode: str, key: str) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", f'"{mode}"')
+        c.insert_json5(key, f'["{endpoint}"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        return c
+
+    from schemas.codec import encode
+    from schemas.messages import Pose
+
+    with zenoh.open(conf("router", "listen/endpoints")), zenoh.open(conf("client", "connect/endpoints")) as rs, zenoh.open(
+        conf("client", "connect/endpoints")
+    ) as ps:
+        stop = threading.Event()
+        rec = Recorder(rs, RecorderSettings(out=tmp_path / "split.mcap", split_duration=0.5, chunk_seconds=0.1))
+        box: dict = {}
+        th = threading.Thread(target=lambda: box.setdefault("sink", rec.run(stop)))
+        th.start()
+        rec.ready.wait(5)
+        time.sleep(0.3)
+        pub = ps.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
+        n = 0
+        t_end = time.monotonic() + 1.8
+        while time.monotonic() < t_end:
+            pub.put(encode(Pose(robot="r0", t=n * 0.01, seq=n, x=0.0, y=0.0, theta=0.0)))
+            n += 1
+            time.sleep(0.005)
+        time.sleep(0.3)
+        stop.set()
+        th.join()
+    files = box["sink"].files
+    assert len(files) >= 3 and all(f.name.startswith("split_") for f in files)
+    seqs = []
+    for f in files:  # each part is a complete file with its own summary and stats
+        with open(f, "rb") as fh:
+            assert make_reader(fh).get_summary() is not None
+        seqs += [r.sequence for r in read_records(f) if r.topic != "/tf"]
+        assert STATS in read_metadata(f) and MANIFEST in read_metadata(f)
+    assert seqs == list(range(n))  # nothing lost across the splits
