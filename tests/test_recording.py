@@ -178,6 +178,7 @@ def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
     # (1 s, plus scheduling slack) before the kill
     assert seqs == list(range(len(seqs)))
     before = sum(1 for t in sent_at if t < kill_at - 1.6)
+    print(f"sigkill: sent {len(sent_at)}, recovered {len(seqs)}, sent more than 1.6 s before the kill {before}")
     assert len(seqs) >= before, (len(seqs), before, len(sent_at))
     assert [rr.sequence for rr in read_records(broken, recover=True) if rr.topic != "/tf"] == seqs
 
