@@ -37,6 +37,7 @@ from schemas.messages import Belief, NeighborBelief, Odometry, RangeBearing, Rea
 
 log = logging.getLogger("swarm.agent")
 INBOX_LIMIT = 100_000
+MAX_NEIGHBORS = 64  # neighbours met on the fly; each costs a filter (512 particles)
 CHANNEL_CAPACITY = 4096
 
 
@@ -84,7 +85,7 @@ class AgentNode:
         self.fixed_neighbors = s.neighbors is not None
         self.core = AgentCore(s.agent, np.ones((1, max(len(names), 0)), bool) if names else np.zeros((1, 0), bool), distance)
         self.stats = s.stats
-        for k in ("periods", "steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks", "seq_gaps"):
+        for k in ("periods", "steps", "readings", "missed_periods", "stale_odom_stops", "inbox_overflow", "superseded", "not_neighbor", "late_ticks", "seq_gaps", "skipped_ticks", "readings_without_odom", "too_many_neighbors"):
             self.stats.setdefault(k, 0)
         self.seq = {"cmd_vel": 0, "belief": 0}
         self._last_seq: dict[str, int] = {}
@@ -130,6 +131,10 @@ class AgentNode:
             self.rejections.add(self.keys.obs(self.robot), "not-a-neighbour", f"reading of {neighbor!r}")
             return None
         k = self.core.n_slots
+        if k >= MAX_NEIGHBORS:
+            self.stats["too_many_neighbors"] += 1
+            self.rejections.add(self.keys.obs(self.robot), "too-many-neighbours", f"reading of {neighbor!r}: {k} neighbours already")
+            return None
         self.core.add_slots(1, (self.s.formation_distance or {}).get(neighbor, 0.0))
         self.slots[neighbor] = k
         log.info("%s: new neighbour %s in slot %d", self.robot, neighbor, k)
@@ -228,7 +233,8 @@ class AgentNode:
         self._next_status = now + self.s.status_every
         rej = self.rejections.by_reason()
         log.info(
-            "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d, seq gaps %d",
+            "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, inbox overflow %d, seq gaps %d, "
+            "skipped ticks %d, readings without odometry %d",
             self.robot,
             "final" if final else "status",
             self.stats["periods"],
@@ -238,6 +244,8 @@ class AgentNode:
             self.stats["missed_periods"],
             self.stats["inbox_overflow"],
             self.stats["seq_gaps"],
+            self.stats["skipped_ticks"],
+            self.stats["readings_without_odom"],
         )
 
     def _run_lockstep(self, stop: threading.Event) -> None:
@@ -262,6 +270,12 @@ class AgentNode:
                 odoms[m.t] = m
             for m in self._drain(self.obs_sub, "obs"):
                 obs[m.t] = m
+            # a tick whose inputs never came (lost, or published before this agent subscribed) must not
+            # block the newer ones: once a newer tick is complete, the older ones are skipped, and counted
+            complete = [j for j, tk in enumerate(ticks) if tk.t in odoms and tk.t in obs]
+            if complete and complete[0] > 0:
+                self.stats["skipped_ticks"] += complete[0]
+                del ticks[: complete[0]]
             # serve every tick whose inputs are complete, in order
             while ticks and ticks[0].t in odoms and ticks[0].t in obs:
                 tick = ticks.pop(0)
@@ -298,6 +312,8 @@ class AgentNode:
             if odom is None or now - odom_at > self.s.odom_timeout:
                 if odom is not None:
                     self.stats["stale_odom_stops"] += 1
+                # without odometry a reading cannot be placed in the odometry frame: counted, not used
+                self.stats["readings_without_odom"] += len(readings)
                 self.publish_zero(t)
                 self._status()
                 continue

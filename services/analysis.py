@@ -25,6 +25,8 @@ def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], 
         raise ValueError(f"{path}: needs the poses of at least 2 robots, found {len(per)}")
     robots = sorted(per, key=lambda n: (len(n), n))
     common = sorted(set.intersection(*(set(v) for v in per.values())))
+    if not common:
+        raise ValueError(f"{path}: the robots' poses share no time stamp (tracker poses are not aligned yet)")
     poses = np.array([[per[n][t] for n in robots] for t in common], dtype=float)
     return robots, np.array(common), poses
 

@@ -434,7 +434,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("out") / (Path(args.input).stem + "-analysis"))
     if not Path(args.input).exists():
         raise CLIError(f"no such file: {args.input}")
-    print(analyze_file(Path(args.input), out, recover=args.recover))
+    try:
+        print(analyze_file(Path(args.input), out, recover=args.recover))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
     return 0
 
 
@@ -467,8 +470,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise CLIError(f"no such file: {args.input}")
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
-        n = replay(sess, Path(args.input), stop, keys=list(args.key), speed=None if args.as_fast_as_possible else args.speed, loop=args.loop)
-    print(f"replayed {n} messages from {args.input}")
+        n, bad = replay(sess, Path(args.input), stop, keys=list(args.key), speed=None if args.as_fast_as_possible else args.speed, loop=args.loop)
+    print(f"replayed {n} messages from {args.input}" + (f"; {bad} records that are not valid messages skipped" if bad else ""))
     return 0
 
 

@@ -28,6 +28,8 @@ from schemas.keys import Keys
 from .mcap_io import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, MANIFEST, STATS, TF_TOPIC, frame_transform, schema_bytes, schema_name, to_ns
 
 log = logging.getLogger("swarm.record")
+QUEUE_LIMIT = 1_000_000  # samples waiting to be written; past it they are counted as overflow
+DRAIN_BATCH = 2_000  # samples written between two looks at the clock (chunk flush, split, stop)
 _json = msgspec.json.Encoder()
 
 
@@ -135,8 +137,12 @@ class Recorder:
         self.rejections = Rejections()
         self.ready = threading.Event()
         self.sink: McapSink | None = None
+        self.overflow = 0
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self.q.qsize() >= QUEUE_LIMIT:
+            self.overflow += 1  # reported at exit and in the stats metadata: never silent
+            return
         self.q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     def run(self, stop: threading.Event, drain_seconds: float = 0.3) -> McapSink:
@@ -155,7 +161,11 @@ class Recorder:
         finally:
             for sub in subs:
                 sub.undeclare()
-            self._drain(sink, timeout=0.0)
+            while not self.q.empty():
+                self._drain(sink, timeout=0.0)
+            if self.overflow:
+                self.rejections.add("recorder", "queue-overflow", f"{self.overflow} samples")
+                sink.stats.setdefault("_queue_overflow", ChannelStats()).messages = self.overflow
             sink.close()
         return sink
 
@@ -164,12 +174,13 @@ class Recorder:
             item = self.q.get(timeout=timeout) if timeout > 0 else self.q.get_nowait()
         except queue.Empty:
             return
-        while True:
+        for _ in range(DRAIN_BATCH):
             self._write(sink, *item)
             try:
                 item = self.q.get_nowait()
             except queue.Empty:
                 return
+        self._write(sink, *item)
 
     def _write(self, sink: McapSink, key: str, payload: bytes, log_time: int) -> None:
         try:
@@ -181,6 +192,10 @@ class Recorder:
             return
         msg = CODECS[kind].decode(payload, key, self.rejections, robot=robot)
         if msg is None:
+            return
+        if msg.seq >= 1 << 32 or not 0 <= msg.t < 1.8e10:
+            # valid on the bus, but MCAP stores sequence as uint32 and times as uint64 nanoseconds
+            self.rejections.add(key, "unrecordable", f"seq {msg.seq} or t {msg.t} outside MCAP's ranges")
             return
         sink.write(key, kind, _json.encode(msg), log_time, to_ns(msg.t), msg.seq)
         if kind == "pose" and self.s.foxglove:

@@ -116,7 +116,7 @@ def run_variant(rec: Recording, controller: str, particles: int, seed: int) -> V
                     es.append(float(np.linalg.norm(out.belief.mean[0, s] - truth)))
                 if es:
                     err[k, i] = np.mean(es)
-            recorded = rec.cmd.get(r, {}).get(k)
+            recorded = rec.cmd.get(r, {}).get(int(od["seq"]))  # lockstep: tick k answers the k-th odometry
             if recorded is not None:
                 du[k, i] = out.u[0] - recorded[0]
                 dw[k, i] = out.omega[0] - recorded[1]

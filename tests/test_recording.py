@@ -122,7 +122,8 @@ def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path
         th.start()
         rec.ready.wait(5)
         time.sleep(0.5)
-        n = replay(pub_s, out / "run.mcap", threading.Event(), speed=None)
+        n, bad = replay(pub_s, out / "run.mcap", threading.Event(), speed=None)
+        assert bad == 0
         time.sleep(0.5)
         stop.set()
         th.join()
@@ -262,3 +263,34 @@ def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
         seqs += [r.sequence for r in read_records(f) if r.topic != "/tf"]
         assert STATS in read_metadata(f) and MANIFEST in read_metadata(f)
     assert seqs == list(range(n))  # nothing lost across the splits
+
+
+def test_values_mcap_cannot_store_are_counted_not_fatal(tmp_path: Path) -> None:
+    from schemas.codec import encode
+    from schemas.messages import Pose
+    from services.recorder import McapSink
+
+    rec = Recorder(None, RecorderSettings(out=tmp_path / "x.mcap"))  # type: ignore[arg-type]
+    sink = McapSink(rec.s)
+    key = "swarm/demo/r0/pose"
+    rec._write(sink, key, encode(Pose(robot="r0", t=1.0, seq=2**40, x=0.0, y=0.0, theta=0.0)), time.time_ns())
+    rec._write(sink, key, encode(Pose(robot="r0", t=1e300, seq=1, x=0.0, y=0.0, theta=0.0)), time.time_ns())
+    rec._write(sink, key, encode(Pose(robot="r0", t=2.0, seq=2, x=0.0, y=0.0, theta=0.0)), time.time_ns())
+    rec._write(sink, "swarm/demo/r0/pose", b"\xc1", time.time_ns())
+    sink.close()
+    assert rec.rejections.by_reason() == {"unrecordable": 2, "malformed": 1}
+    assert [r.sequence for r in read_records(tmp_path / "x.mcap") if r.topic == key] == [2]
+
+
+def test_analyze_explains_unaligned_poses(tmp_path: Path) -> None:
+    from schemas.codec import encode
+    from schemas.messages import Pose
+    from services.cli import main
+    from services.recorder import McapSink
+
+    rec = Recorder(None, RecorderSettings(out=tmp_path / "u.mcap"))  # type: ignore[arg-type]
+    sink = McapSink(rec.s)
+    for i, r in enumerate(("r0", "r1")):
+        rec._write(sink, f"swarm/demo/{r}/pose", encode(Pose(robot=r, t=0.1 * i + 0.05, seq=0, x=0.0, y=0.0, theta=0.0, source="tracker")), time.time_ns())
+    sink.close()
+    assert main(["analyze", str(tmp_path / "u.mcap"), "--out", str(tmp_path / "a")]) == 2

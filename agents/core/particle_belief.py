@@ -157,8 +157,10 @@ class ParticleBelief(Estimator):
         e = np.sqrt(px * px + py * py)
         w = state.w[a, k] * self.noise.relative_likelihood(z[:, None, :], e, np.arctan2(py, px))
         total = w.sum(axis=1, keepdims=True)
-        # every particle at essentially zero likelihood (a reading far outside the cloud): trust the reading,
-        # restart this neighbour's cloud from it rather than divide by zero
+        # the likelihood is scaled so the best particle scores 1, so the total vanishes only when the weights
+        # themselves have underflowed to zero where the reading is likely: restart this neighbour's cloud from
+        # the reading rather than divide by zero. (A reading far outside a healthy cloud does not land here:
+        # as in any bootstrap particle filter, the weight collapses onto the nearest particles.)
         lost = total[:, 0] <= 1e-300
         if lost.any():
             self._initialise(state, a[lost], k[lost], z[lost], odom, rng)
