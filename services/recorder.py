@@ -200,7 +200,7 @@ class Recorder:
         sink.write(key, kind, _json.encode(msg), log_time, to_ns(msg.t), msg.seq)
         if kind == "pose" and self.s.foxglove:
             tf = frame_transform(msg.robot, msg.t, msg.x, msg.y, msg.theta)
-            sink.write(TF_TOPIC, "tf", json.dumps(tf).encode(), log_time, to_ns(msg.t), 0)
+            sink.write(TF_TOPIC, "tf", _json.encode(tf), log_time, to_ns(msg.t), 0)
 
 
 def format_stats(sink: McapSink, rejections: Rejections) -> str:
