@@ -30,17 +30,11 @@ import zenoh
 from services.launcher import LaunchSettings, launch
 from services.runtime import free_tcp_port
 from services.scenario import PROFILES, Scenario, WorldSection
+from services.zenoh_config import ZenohOptions, make_config
 
 
 def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", f'"{mode}"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if connect:
-        c.insert_json5("connect/endpoints", f'["{connect}"]')
-    if listen:
-        c.insert_json5("listen/endpoints", f'["{listen}"]')
-    return c
+    return make_config(ZenohOptions(mode=mode, connect=(connect,) if connect else (), listen=(listen,) if listen else ()))
 
 
 def pong(endpoint: str) -> None:

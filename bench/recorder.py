@@ -27,14 +27,12 @@ from schemas.messages import Pose
 from services.mcap_io import read_metadata, read_records, schema_bytes
 from services.recorder import Recorder, RecorderSettings
 from services.runtime import free_tcp_port
+from services.zenoh_config import ZenohOptions, make_config
 
 
 def _conf(mode: str, key: str, ep: str) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", f'"{mode}"')
-    c.insert_json5(key, f'["{ep}"]')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return c
+    where = {"listen": (ep,)} if key.startswith("listen") else {"connect": (ep,)}
+    return make_config(ZenohOptions(mode=mode, **where))
 
 
 def raw_writer(msgs: list[Pose], path: Path) -> float:

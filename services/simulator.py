@@ -137,17 +137,20 @@ class Simulator:
                 )
                 for m in mine
             ]
-            k_odom, k_obs, k_pose = self._pub[name]
+            k_odom, k_obs, _ = self._pub[name]
             u, om = self.applied[i]
             k_odom.put(CODECS["odom"].encode(Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th)))
             k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings)))
-            k_pose.put(CODECS["pose"].encode(Pose(robot=name, t=t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")))
+            self._publish_pose(i, name)
+
+    def _publish_pose(self, i: int, name: str) -> None:
+        x, y, th = (float(v) for v in self.world.pose[0, i])
+        pose = Pose(robot=name, t=self.world.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")
+        self._pub[name][2].put(CODECS["pose"].encode(pose))
 
     def _publish_poses(self) -> None:
-        w = self.world
         for i, name in enumerate(self.names):
-            x, y, th = (float(v) for v in w.pose[0, i])
-            self._pub[name][2].put(CODECS["pose"].encode(Pose(robot=name, t=w.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")))
+            self._publish_pose(i, name)
 
     def _decode_twist(self, key: str, payload: bytes):
         try:

@@ -19,6 +19,7 @@ from agents.core.world import pairwise_rmse
 from services.experiment import run_single
 from services.launcher import LaunchSettings, launch
 from services.scenario import PROFILES
+from services.zenoh_config import ZenohOptions, make_config
 
 FIG6B = PROFILES["fig6b"]
 
@@ -64,11 +65,7 @@ def test_malformed_payloads_are_counted_and_the_swarm_still_converges(tmp_path: 
         if k % 25 or k > 400:
             return
         if "s" not in garbage_session:
-            conf = zenoh.Config()
-            conf.insert_json5("mode", '"client"')
-            conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-            conf.insert_json5("scouting/multicast/enabled", "false")
-            garbage_session["s"] = zenoh.open(conf)
+            garbage_session["s"] = zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,))))
         s = garbage_session["s"]
         sent["rounds"] += 1
         rng = np.random.default_rng(k)

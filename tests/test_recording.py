@@ -27,6 +27,7 @@ from services.recorder import Recorder, RecorderSettings
 from services.replay import replay
 from services.runtime import free_tcp_port
 from services.scenario import PROFILES
+from services.zenoh_config import ZenohOptions, make_config
 
 
 @pytest.fixture(scope="module")
@@ -102,17 +103,10 @@ def test_analyze_gives_the_live_runs_rmse(recorded, tmp_path: Path) -> None:
 def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path) -> None:
     out, _ = recorded
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = make_config(ZenohOptions(mode="router", listen=(endpoint,)))
 
     def client() -> zenoh.Session:
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        return zenoh.open(c)
+        return zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,))))
 
     with zenoh.open(conf), client() as rec_s, client() as pub_s:
         stop = threading.Event()
@@ -144,10 +138,7 @@ def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         )  # fmt: skip
         assert "recording" in rec.stdout.readline()  # type: ignore[union-attr]
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", f'["{endpoint}"]')
-        c.insert_json5("scouting/multicast/enabled", "false")
+        c = make_config(ZenohOptions(mode="client", connect=(endpoint,)))
         from schemas.codec import encode
         from schemas.messages import Pose
 
@@ -224,18 +215,12 @@ def test_the_typescript_reference_reader_counts_the_same_messages(recorded) -> N
 def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
 
-    def conf(mode: str, key: str) -> zenoh.Config:
-        c = zenoh.Config()
-        c.insert_json5("mode", f'"{mode}"')
-        c.insert_json5(key, f'["{endpoint}"]')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        return c
-
     from schemas.codec import encode
     from schemas.messages import Pose
 
-    with zenoh.open(conf("router", "listen/endpoints")), zenoh.open(conf("client", "connect/endpoints")) as rs, zenoh.open(
-        conf("client", "connect/endpoints")
+    router = make_config(ZenohOptions(mode="router", listen=(endpoint,)))
+    with zenoh.open(router), zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as rs, zenoh.open(
+        make_config(ZenohOptions(mode="client", connect=(endpoint,)))
     ) as ps:
         stop = threading.Event()
         rec = Recorder(rs, RecorderSettings(out=tmp_path / "split.mcap", split_duration=0.5, chunk_seconds=0.1))
