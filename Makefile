@@ -3,8 +3,13 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# one-time builds live outside the clone, so a fresh clone (CI) reuses them
+CACHE ?= $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/bayesian-rendezvous
+CARGO ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
+MCAP_CHECK_DIR := $(CACHE)/mcap-check
+MCAP_CHECK := $(MCAP_CHECK_DIR)/release/swarm-mcap-check
 
-.PHONY: sim test experiment bench clean
+.PHONY: sim test experiment bench clean mcap-check
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,14 +22,12 @@ $(STAMP): pyproject.toml | $(BIN)/python
 sim: $(STAMP)
 	$(BIN)/swarm sim --out out/sim
 
-JS := tests/js/node_modules/.installed
+# Foxglove's Rust MCAP reader, the recording tests' independent cross-check (cargo only rebuilds what changed)
+mcap-check:
+	$(CARGO) build --release --locked --quiet --manifest-path tests/mcap_rs/Cargo.toml --target-dir $(MCAP_CHECK_DIR)
 
-$(JS): tests/js/package.json tests/js/package-lock.json
-	npm ci --prefix tests/js --no-audit --no-fund --silent
-	touch $(JS)
-
-test: $(STAMP) $(JS)
-	$(BIN)/python -m pytest -q
+test: $(STAMP) mcap-check
+	SWARM_MCAP_CHECK=$(MCAP_CHECK) $(BIN)/python -m pytest -q
 
 experiment: $(STAMP)
 	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories

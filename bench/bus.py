@@ -27,10 +27,10 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services.launcher import LaunchSettings, launch
-from services.runtime import free_tcp_port
-from services.scenario import PROFILES, Scenario, WorldSection
-from services.zenoh_config import ZenohOptions, make_config
+from services.sim.launcher import LaunchSettings, launch
+from services.config.runtime import free_tcp_port
+from services.config.scenario import PROFILES, Scenario, WorldSection
+from services.config.zenoh_config import ZenohOptions, make_config
 
 
 def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> zenoh.Config:

@@ -14,7 +14,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"  # robots, swarms and roles: safe inside a key, the same in messages
+NAME = re.compile(NAME_PATTERN)
 ROBOT_KINDS = ("pose", "obs", "odom", "cmd_vel", "belief")
 ROOT = "swarm"
 

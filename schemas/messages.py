@@ -18,8 +18,11 @@ from typing import Annotated, Literal
 
 import msgspec
 
-RobotId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="robot name: letters, digits, _ and -")]
+from .keys import NAME_PATTERN
+
+RobotId = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN, description="robot name: letters, digits, _ and -")]
 Seq = Annotated[int, msgspec.Meta(ge=0, description="per-publisher sequence number")]
+Step = Annotated[int, msgspec.Meta(ge=0, description="lockstep step")]
 ANGLE_TOL = 1e-6
 
 
@@ -79,14 +82,16 @@ class Reading(_Msg):
 class RangeBearing(_Msg):
     """Readings of one or more neighbours by ``robot``. Key ``swarm/<swarm>/<robot>/obs``.
 
-    In lockstep the simulator sends exactly one per robot and tick (``t`` = the tick's time),
-    possibly with no readings, so an agent knows the tick's readings are complete.
+    In lockstep the simulator sends exactly one per robot and tick (``t`` = the tick's time, ``tick`` =
+    its step), possibly with no readings, so an agent knows the tick's readings are complete.
+    ``tick`` is null in real time (and from publishers that predate the field).
     """
 
     robot: RobotId
     t: float
     seq: Seq
     readings: list[Reading] = []
+    tick: Step | None = None
 
     def __post_init__(self) -> None:
         _finite(self, "t")
@@ -96,7 +101,7 @@ class Odometry(_Msg):
     """The robot's own motion: measured body velocity ``u`` [m/s], ``omega`` [rad/s], and its dead-reckoned pose
     ``x, y`` [m], ``theta`` [rad] in its own odometry frame (origin arbitrary; only changes matter).
 
-    Key ``swarm/<swarm>/<robot>/odom``.
+    Key ``swarm/<swarm>/<robot>/odom``. ``tick``: the lockstep step it belongs to, or null in real time.
     """
 
     robot: RobotId
@@ -107,6 +112,7 @@ class Odometry(_Msg):
     x: float
     y: float
     theta: float
+    tick: Step | None = None
 
     def __post_init__(self) -> None:
         _finite(self, "t", "u", "omega", "x", "y", "theta")
@@ -124,7 +130,7 @@ class Twist(_Msg):
     seq: Seq
     u: float
     omega: float
-    tick: Annotated[int, msgspec.Meta(ge=0)] | None = None
+    tick: Step | None = None
 
     def __post_init__(self) -> None:
         _finite(self, "t", "u", "omega")
@@ -168,7 +174,7 @@ class Tick(_Msg):
 
     t: float
     seq: Seq
-    step: Annotated[int, msgspec.Meta(ge=0)]
+    step: Step
     dt: float
     stop: bool = False
 

@@ -16,10 +16,10 @@ import pytest
 import zenoh
 
 from agents.core.world import pairwise_rmse
-from services.experiment import run_single
-from services.launcher import LaunchSettings, launch
-from services.scenario import PROFILES
-from services.zenoh_config import ZenohOptions, make_config
+from services.offline.experiment import run_single
+from services.sim.launcher import LaunchSettings, launch
+from services.config.scenario import PROFILES
+from services.config.zenoh_config import ZenohOptions, make_config
 
 FIG6B = PROFILES["fig6b"]
 
@@ -144,6 +144,6 @@ def test_agent_killed_mid_run_is_dropped_and_the_others_gather(tmp_path: Path) -
 
 
 def _free_port() -> int:
-    from services.runtime import free_tcp_port
+    from services.config.runtime import free_tcp_port
 
     return free_tcp_port()

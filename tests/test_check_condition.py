@@ -3,7 +3,7 @@ import pytest
 
 from agents.core.agent_step import AgentConfig
 from agents.core.range_bearing import RangeBearingNoise
-from services.check_condition import check_condition, format_report
+from services.offline.check_condition import check_condition, format_report
 from services.cli import main
 
 

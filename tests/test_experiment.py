@@ -4,8 +4,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from services.experiment import run_block, run_experiment
-from services.scenario import PROFILES
+from services.offline.experiment import run_block, run_experiment
+from services.config.scenario import PROFILES
 
 
 def _small(name: str, **kw: object):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -20,14 +21,14 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from services.analysis import analyze_file, poses_from_recording
-from services.launcher import LaunchSettings, launch
-from services.mcap_io import MANIFEST, STATS, JsonDecoderFactory, read_metadata, read_records
-from services.recorder import Recorder, RecorderSettings
-from services.replay import replay
-from services.runtime import free_tcp_port
-from services.scenario import PROFILES
-from services.zenoh_config import ZenohOptions, make_config
+from services.offline.analysis import analyze_file, poses_from_recording
+from services.sim.launcher import LaunchSettings, launch
+from services.record.mcap_io import MANIFEST, STATS, JsonDecoderFactory, read_metadata, read_records
+from services.record.recorder import Recorder, RecorderSettings
+from services.record.replay import replay
+from services.config.runtime import free_tcp_port
+from services.config.scenario import PROFILES
+from services.config.zenoh_config import ZenohOptions, make_config
 
 
 @pytest.fixture(scope="module")
@@ -176,7 +177,7 @@ def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
 
 
 def test_refilter_reproduces_the_recorded_filter_and_compares_others(recorded, tmp_path: Path) -> None:
-    from services.refilter import load_recording, refilter, run_variant
+    from services.offline.refilter import load_recording, refilter, run_variant
 
     out, res = recorded
     rec = load_recording(out / "run.mcap")
@@ -196,20 +197,41 @@ def test_refilter_reproduces_the_recorded_filter_and_compares_others(recorded, t
     assert (tmp_path / "refilter.png").stat().st_size > 0
 
 
-def test_the_typescript_reference_reader_counts_the_same_messages(recorded) -> None:
-    """A reader that is not our Python dependency: @mcap/core under node (installed by `make test`)."""
-    import shutil
+def _rust_reader() -> Path:
+    """Foxglove's Rust reader (tests/mcap_rs), built by `make test` outside the clone."""
+    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bayesian-rendezvous/mcap-check/release/swarm-mcap-check"
+    exe = Path(os.environ.get("SWARM_MCAP_CHECK", default))
+    assert exe.is_file(), f"{exe} is missing: `make test` (or `make mcap-check`) builds it with cargo"
+    return exe
 
+
+def test_the_rust_reader_counts_the_same_messages_and_schemas(recorded) -> None:
+    """A reader that is not our Python dependency: the `mcap` crate, linear and through the chunk indexes."""
     out, _ = recorded
-    node = shutil.which("node")
-    assert node, "node is needed for this cross-check (make test installs tests/js)"
-    js = Path(__file__).parent / "js"
-    r = subprocess.run([node, str(js / "count.mjs"), str(out / "run.mcap")], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([str(_rust_reader()), str(out / "run.mcap")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     theirs = json.loads(r.stdout)
     ours = Counter(rec.topic for rec in read_records(out / "run.mcap"))
+    print(f"rust reader: {sum(theirs['counts'].values())} messages on {len(theirs['counts'])} topics, {theirs['chunks']} chunks; python reader: {sum(ours.values())}")
     assert theirs["footer"] is True
     assert theirs["counts"] == dict(ours)
+    assert theirs["indexed_counts"] == dict(ours), "reading through the chunk indexes finds every message"
+    assert theirs["chunks"] >= 1 and theirs["chunk_indexes"] == theirs["chunks"]
+    with open(out / "run.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    expected = {c.topic: {"name": summary.schemas[c.schema_id].name, "encoding": "jsonschema"} for c in summary.channels.values()}
+    assert theirs["schemas"] == expected
+    assert set(theirs["message_encodings"].values()) == {"json"}
+
+
+def test_the_rust_reader_rejects_a_truncated_file(recorded, tmp_path: Path) -> None:
+    out, _ = recorded
+    data = (out / "run.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = subprocess.run([str(_rust_reader()), str(cut)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "swarm-mcap-check:" in r.stderr, (r.returncode, r.stderr)
 
 
 def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
@@ -253,7 +275,7 @@ def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
 def test_values_mcap_cannot_store_are_counted_not_fatal(tmp_path: Path) -> None:
     from schemas.codec import encode
     from schemas.messages import Pose
-    from services.recorder import McapSink
+    from services.record.recorder import McapSink
 
     rec = Recorder(None, RecorderSettings(out=tmp_path / "x.mcap"))  # type: ignore[arg-type]
     sink = McapSink(rec.s)
@@ -271,7 +293,7 @@ def test_analyze_explains_unaligned_poses(tmp_path: Path) -> None:
     from schemas.codec import encode
     from schemas.messages import Pose
     from services.cli import main
-    from services.recorder import McapSink
+    from services.record.recorder import McapSink
 
     rec = Recorder(None, RecorderSettings(out=tmp_path / "u.mcap"))  # type: ignore[arg-type]
     sink = McapSink(rec.s)

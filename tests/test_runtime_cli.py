@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from services.runtime import free_tcp_port
+from services.config.runtime import free_tcp_port
 
 SWARM = [sys.executable, "-m", "services.cli"]
 
@@ -92,7 +92,7 @@ def test_router_and_agent_run_and_stop_cleanly() -> None:
 def test_deploy_zenoh_files_load_and_flags_override() -> None:
     from pathlib import Path
 
-    from services.zenoh_config import ZenohOptions, make_config
+    from services.config.zenoh_config import ZenohOptions, make_config
 
     root = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
     for name in ("router.json5", "agent-client.json5"):
@@ -100,7 +100,7 @@ def test_deploy_zenoh_files_load_and_flags_override() -> None:
         assert json.loads(conf.get_json("mode")) == "peer"
         assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:9999"]
         assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    from services.zenoh_config import ZenohSetupError
+    from services.config.zenoh_config import ZenohSetupError
 
     with pytest.raises(ZenohSetupError, match="cannot load zenoh config"):
         make_config(ZenohOptions(config_file=str(root / "missing.json5")))

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import main
-from services.scenario import PROFILES, ScenarioError, decode_scenario, encode_scenario, load_scenario
+from services.config.scenario import PROFILES, ScenarioError, decode_scenario, encode_scenario, load_scenario
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .belief import BeliefSummary, Observations
+from .belief import BeliefSummary, Moments, Observations
 from .control_laws import LAWS, Gains, cyclic_pursuit, formation, rendezvous
 from .estimator import Estimator
 from .latest_observation import BasicEstimator, MotionEstimator
@@ -79,6 +79,20 @@ def make_estimator(cfg: AgentConfig) -> Estimator:
             max_obs_age=age,
         )
     return UnscentedBelief(cfg.noise, walk_sigma=cfg.walk_sigma, max_obs_age=age)
+
+
+def control(cfg: AgentConfig, m: Moments, formation_distance: NDArray | None = None) -> tuple[NDArray, NDArray]:
+    """The configured control law on belief moments (each (A, K)): ``(u [m/s], omega [rad/s])``, each (A,).
+
+    formation_distance: (A, K) [m], needed by the formation law only.
+    """
+    if cfg.law == "rendezvous":
+        return rendezvous(m, cfg.gains)
+    if cfg.law == "formation":
+        if formation_distance is None:
+            raise ValueError("the formation law needs formation_distance (agents, slots) [m]")
+        return formation(m, formation_distance, cfg.gains)
+    return cyclic_pursuit(m, cfg.gains, cfg.pursuit_beta)
 
 
 @dataclass
@@ -170,14 +184,7 @@ class AgentCore:
         self.estimator.update(self.state, obs, odom, t, rng)
         m = self.estimator.moments(self.state, odom, t)
         m.valid &= self.slot_valid
-        gains = self.cfg.gains
-        if self.cfg.law == "rendezvous":
-            u, omega = rendezvous(m, gains)
-        elif self.cfg.law == "formation":
-            assert self.formation_distance is not None
-            u, omega = formation(m, self.formation_distance, gains)
-        else:
-            u, omega = cyclic_pursuit(m, gains, self.cfg.pursuit_beta)
+        u, omega = control(self.cfg, m, self.formation_distance)
         belief = None
         if want_belief:
             belief = self.estimator.summary(self.state, odom, t)

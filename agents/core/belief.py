@@ -65,25 +65,6 @@ class BeliefSummary:
     valid: NDArray[np.bool_]
 
 
-def odom_to_relative(qx: NDArray, qy: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
-    """Odometry-frame points (A, ...) -> robot-frame relative positions [m]; odom (A, 3) per row."""
-    shape = (-1,) + (1,) * (qx.ndim - 1)
-    o = odom.reshape(-1, 3)
-    dx = qx - o[:, 0].reshape(shape)
-    dy = qy - o[:, 1].reshape(shape)
-    c = np.cos(o[:, 2]).reshape(shape)
-    s = np.sin(o[:, 2]).reshape(shape)
-    return c * dx + s * dy, c * dy - s * dx
-
-
-def relative_to_odom(px: NDArray, py: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
-    """Robot-frame relative positions (M, ...) -> odometry-frame points; odom (M, 3) per row."""
-    shape = (-1,) + (1,) * (px.ndim - 1)
-    c = np.cos(odom[:, 2]).reshape(shape)
-    s = np.sin(odom[:, 2]).reshape(shape)
-    return odom[:, 0].reshape(shape) + c * px - s * py, odom[:, 1].reshape(shape) + s * px + c * py
-
-
 def polar_jacobian_cov(z: NDArray, cov_z: NDArray) -> NDArray:
     """Covariance of ``p = e [cos a, sin a]`` linearised at z (..., 2) from cov_z (2, 2) -> (..., 2, 2)."""
     e, a = z[..., 0], z[..., 1]

@@ -34,6 +34,35 @@ def cycle(n: int, directed: bool = False) -> NDArray[np.bool_]:
     return a
 
 
+GRAPH_KINDS = ("complete", "cycle", "directed-cycle", "range", "edges")
+
+
+def make_graph(
+    kind: str,
+    n: int,
+    edges: Iterable[tuple[int, int]] | None = None,
+    positions: NDArray | None = None,
+    max_range: float | None = None,
+) -> NDArray[np.bool_]:
+    """The graph of one of :data:`GRAPH_KINDS` over ``n`` robots; ``edges`` for "edges", ``positions`` (N, 2) [m]
+    and ``max_range`` [m] for "range" (fixed from the positions given)."""
+    if kind == "complete":
+        return complete(n)
+    if kind in ("cycle", "directed-cycle"):
+        return cycle(n, directed=kind == "directed-cycle")
+    if kind == "edges":
+        if not edges:
+            raise GraphError("graph 'edges' needs a list of [i, j] pairs")
+        return from_edges(n, edges)
+    if kind == "range":
+        if max_range is None:
+            raise GraphError("graph 'range' needs a range [m]")
+        if positions is None:
+            raise GraphError("graph 'range' is fixed from the initial positions; give them")
+        return range_limited(positions, max_range)
+    raise GraphError(f"unknown graph {kind!r}; one of {', '.join(GRAPH_KINDS)}")
+
+
 def range_limited(positions: NDArray, max_range: float) -> NDArray[np.bool_]:
     """i observes j when they are at most ``max_range`` [m] apart; positions (N, 2) [m]."""
     p = np.asarray(positions, dtype=np.float64)

@@ -35,6 +35,9 @@ def euler_step(pose: NDArray, u: NDArray, omega: NDArray, dt: float) -> NDArray:
     return out
 
 
+SATURATION_MODES = ("none", "forward", "wheels")
+
+
 @dataclass(frozen=True)
 class Saturation:
     """Actuator limits applied to a commanded twist.
@@ -52,8 +55,8 @@ class Saturation:
     axle: float = KHEPERA3_AXLE
 
     def __post_init__(self) -> None:
-        if self.mode not in ("none", "forward", "wheels"):
-            raise ValueError(f"saturation mode must be 'none', 'forward' or 'wheels', not {self.mode!r}")
+        if self.mode not in SATURATION_MODES:
+            raise ValueError(f"saturation mode must be one of {', '.join(SATURATION_MODES)}, not {self.mode!r}")
         if not self.max_speed > 0:
             raise ValueError(f"saturation max_speed must be > 0 m/s, got {self.max_speed}")
         if not self.axle > 0:

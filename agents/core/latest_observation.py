@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .belief import BeliefSummary, Moments, Observations, odom_to_relative, polar_jacobian_cov, relative_to_odom
+from .belief import BeliefSummary, Moments, Observations, polar_jacobian_cov
+from .geometry import odom_to_relative, relative_to_odom
 from .estimator import Estimator
 from .range_bearing import RangeBearingNoise
 

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
+from .belief import BeliefSummary, Moments, Observations
+from .geometry import odom_to_relative, relative_to_odom, rotate_to_local
 from .estimator import Estimator
 from .range_bearing import RangeBearingNoise
 from .resampling import SCHEMES, effective_sample_size
@@ -203,11 +204,13 @@ class ParticleBelief(Estimator):
         m = self._local_unit(state, odom).astype(np.float64)
         c, s = np.cos(odom[:, 2, None]), np.sin(odom[:, 2, None])
         # rotate the odometry-frame means into the robot frame, R(-theta)
+        px, py = rotate_to_local(m[0], m[1], c, s)
+        cos_a, sin_a = rotate_to_local(m[2], m[3], c, s)
         return Moments(
-            px=c * m[0] + s * m[1],
-            py=c * m[1] - s * m[0],
-            cos_a=c * m[2] + s * m[3],
-            sin_a=c * m[3] - s * m[2],
+            px=px,
+            py=py,
+            cos_a=cos_a,
+            sin_a=sin_a,
             valid=self.fresh(state, t) & state.initialized,
         )
 

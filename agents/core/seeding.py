@@ -1,6 +1,8 @@
 """Where every random stream of a run comes from: ``SeedSequence(seed, spawn_key=...)``.
 
-A run is identified by (seed, block, controller index c):
+A run is identified by (seed, block, controller); ``c`` below is the controller's index in
+:data:`agents.core.agent_step.CONTROLLERS` (the functions take the controller's name, so this
+mapping lives here only):
 
 - ``(block, 0)``: initial poses and observation phases (shared by all controllers);
 - ``(block, 1 + c, 0)``: the world's sensing noise and drops;
@@ -17,22 +19,32 @@ import zlib
 
 import numpy as np
 
+from .agent_step import CONTROLLERS
+
 
 def generator(seed: int, *key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=tuple(int(k) for k in key))))
 
 
-def world_generators(seed: int, block: int, controller_index: int) -> tuple[np.random.Generator, np.random.Generator]:
-    """(initial world, sensing noise)."""
-    return generator(seed, block, 0), generator(seed, block, 1 + controller_index, 0)
+def _stream(controller: str) -> int:
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
+    return 1 + CONTROLLERS.index(controller)
 
 
-def batch_agent_generator(seed: int, block: int, controller_index: int) -> np.random.Generator:
-    return generator(seed, block, 1 + controller_index, 1)
+def world_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator]:
+    """(initial world, sensing noise) of a run whose agents use ``controller``."""
+    return generator(seed, block, 0), generator(seed, block, _stream(controller), 0)
 
 
-def agent_generator(seed: int, block: int, controller_index: int, robot_index: int) -> np.random.Generator:
-    return generator(seed, block, 1 + controller_index, 1, robot_index)
+def batch_agent_generator(seed: int, block: int, controller: str) -> np.random.Generator:
+    """All agents of a Monte Carlo block as one batch."""
+    return generator(seed, block, _stream(controller), 1)
+
+
+def agent_generator(seed: int, block: int, controller: str, robot_index: int) -> np.random.Generator:
+    """Robot ``robot_index``'s own agent (its own process, or a batch of one)."""
+    return generator(seed, block, _stream(controller), 1, robot_index)
 
 
 def robot_index_from_name(name: str) -> int:

@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .belief import BeliefSummary, Moments, Observations, odom_to_relative, relative_to_odom
+from .belief import BeliefSummary, Moments, Observations
 from .estimator import Estimator
-from .geometry import to_local, wrap_angle
+from .geometry import local_rotation, odom_to_relative, relative_to_odom, wrap_angle
 from .particle_belief import DEFAULT_WALK_SIGMA
 from .range_bearing import RangeBearingNoise
 
@@ -155,8 +155,7 @@ class UnscentedBelief(Estimator):
         state.cov[a, k] = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
 
     def moments(self, state: UKFState, odom: NDArray, t: float) -> Moments:
-        th = odom[:, 2, None]
-        px, py = to_local(state.mean[..., 0] - odom[:, 0, None], state.mean[..., 1] - odom[:, 1, None], th)
+        px, py = odom_to_relative(state.mean[..., 0], state.mean[..., 1], odom)
         x = self.sigma_points(state.mean, state.cov)  # (A, K, 5, 2)
         sx, sy = odom_to_relative(x[..., 0], x[..., 1], odom)
         inv = 1.0 / np.maximum(np.hypot(sx, sy), 1e-12)
@@ -170,9 +169,7 @@ class UnscentedBelief(Estimator):
 
     def summary(self, state: UKFState, odom: NDArray, t: float) -> BeliefSummary:
         px, py = odom_to_relative(state.mean[..., 0], state.mean[..., 1], odom)
-        th = odom[:, 2]
-        c, s = np.cos(th)[:, None, None, None], np.sin(th)[:, None, None, None]
-        rot = np.concatenate([np.concatenate([c, s], -1), np.concatenate([-s, c], -1)], -2)  # R(-theta), (A,1,2,2)
+        rot = local_rotation(odom[:, 2])[:, None]  # R(-theta), (A, 1, 2, 2)
         cov = rot @ state.cov @ np.swapaxes(rot, -1, -2)
         return BeliefSummary(
             mean=np.stack([px, py], -1), cov=cov, ess=np.ones(px.shape), valid=self.fresh(state, t) & state.initialized

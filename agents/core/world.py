@@ -134,3 +134,12 @@ def pairwise_rmse(pose: NDArray) -> NDArray:
     i, j = np.triu_indices(n, 1)
     d2 = (pose[..., i, 0] - pose[..., j, 0]) ** 2 + (pose[..., i, 1] - pose[..., j, 1]) ** 2
     return np.sqrt(d2.mean(axis=-1))
+
+
+CONVERGED_RMSE = 0.2  # [m] the swarm counts as gathered below this pairwise RMSE (the summaries' threshold)
+
+
+def time_below(rmse: NDArray, times: NDArray, level: float = CONVERGED_RMSE) -> float:
+    """The first time [s] an RMSE curve (T,) is below ``level`` [m]; NaN if it never is. times: (T,) [s]."""
+    below = np.flatnonzero(rmse < level)
+    return float(times[below[0]]) if below.size else float("nan")

@@ -11,42 +11,50 @@ from __future__ import annotations
 
 import csv
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.core.agent_step import AgentCore
-from agents.core.belief import Observations
 from agents.core.range_bearing import relative_position
-from agents.core.seeding import agent_generator, robot_index_from_name
-
-from .mcap_io import MANIFEST, read_metadata, read_records
-from .scenario import Scenario, decode_scenario
+from agents.neighbors import Neighbors
+from agents.settings import AgentSettings
+from schemas.messages import Reading
+from services.config.scenario import Scenario, decode_scenario
+from services.record.mcap_io import MANIFEST, read_metadata, read_records
 
 
 @dataclass
 class Recording:
     robots: list[str]
     odom: dict[str, list[dict]]  # per robot, in time order
-    obs: dict[str, dict[float, list[dict]]]  # per robot: t -> readings
+    obs: dict[str, dict[float, list[Reading]]]  # per robot: t -> readings
     cmd: dict[str, dict[int, tuple[float, float]]]  # per robot: tick -> (u, omega)
     pose: dict[str, dict[float, tuple[float, float, float]]]  # per robot: t -> pose
     scenario: Scenario
+    invalid: int = 0  # recorded readings that are not valid readings today (a foreign or older file): skipped
 
 
 def load_recording(path: Path) -> Recording:
     odom: dict[str, list[dict]] = {}
-    obs: dict[str, dict[float, list[dict]]] = {}
+    obs: dict[str, dict[float, list[Reading]]] = {}
     cmd: dict[str, dict[int, tuple[float, float]]] = {}
     pose: dict[str, dict[float, tuple[float, float, float]]] = {}
+    invalid = 0
     for r in read_records(path):
         d = r.data
         if r.schema == "swarm.Odometry":
             odom.setdefault(d["robot"], []).append(d)
         elif r.schema == "swarm.RangeBearing":
-            obs.setdefault(d["robot"], {}).setdefault(float(d["t"]), []).extend(d.get("readings", []))
+            readings = []
+            for x in d.get("readings", []):
+                try:
+                    readings.append(msgspec.convert(x, Reading))
+                except msgspec.ValidationError:
+                    invalid += 1
+            obs.setdefault(d["robot"], {}).setdefault(float(d["t"]), []).extend(readings)
         elif r.schema == "swarm.Twist" and d.get("tick") is not None:
             cmd.setdefault(d["robot"], {})[int(d["tick"])] = (d["u"], d["omega"])
         elif r.schema == "swarm.Pose":
@@ -58,7 +66,7 @@ def load_recording(path: Path) -> Recording:
     robots = sorted(odom, key=lambda n: (len(n), n))
     for v in odom.values():
         v.sort(key=lambda d: d["t"])
-    return Recording(robots, odom, obs, cmd, pose, scn)
+    return Recording(robots, odom, obs, cmd, pose, scn, invalid)
 
 
 @dataclass
@@ -72,51 +80,35 @@ class VariantResult:
 
 def run_variant(rec: Recording, controller: str, particles: int, seed: int) -> VariantResult:
     scn = rec.scenario
-    cfg = scn.agent_config(controller)
-    from dataclasses import replace
-
-    cfg = replace(cfg, particles=particles)
     names = rec.robots
     times = np.array([d["t"] for d in rec.odom[names[0]]])
     err = np.full((len(times), len(names)), np.nan)
     du = np.full((len(times), len(names)), np.nan)
     dw = np.full((len(times), len(names)), np.nan)
-    c = scn.controller_index(controller)
-    scenario_names = scn.robot_names()
-    adjacency = scn.world_config().adjacency if set(names) <= set(scenario_names) else None
+    # the live agents' wiring: the scenario's graph when the robots are the scenario's, else neighbours as first seen
+    graph = set(names) <= set(scn.robot_names())
     for i, r in enumerate(names):
-        # the live agent's slot order: the scenario's graph when the robots are the scenario's, else first seen
-        order = [scenario_names[j] for j in np.flatnonzero(adjacency[scenario_names.index(r)])] if adjacency is not None else []
-        slots: dict[str, int] = {n: k for k, n in enumerate(order)}
-        core = AgentCore(cfg, np.ones((1, len(order)), bool))
-        index = scenario_names.index(r) if adjacency is not None else robot_index_from_name(r)
-        rng = agent_generator(seed, 0, c, index)  # the live agent's own stream
-        for k, od in enumerate(rec.odom[r]):
+        live = AgentSettings.from_scenario(scn, r, controller=controller, seed=seed, graph=graph)
+        cfg = replace(live.agent, particles=particles)
+        neighbors = Neighbors(r, cfg, live.neighbors, live.formation_distance)
+        core, rng = neighbors.core, live.generator  # the live agent's own stream
+        for k, od in enumerate(rec.odom[r][: len(times)]):
             t = float(od["t"])
-            readings = rec.obs.get(r, {}).get(t, [])
-            ks, zs = [], []
-            for rd in readings:
-                if rd["neighbor"] not in slots:
-                    slots[rd["neighbor"]] = core.n_slots
-                    core.add_slots(1)
-                ks.append(slots[rd["neighbor"]])
-                zs.append((rd["range"], rd["bearing"]))
-            o = Observations(np.zeros(len(ks), np.intp), np.array(ks, np.intp), np.array(zs, float).reshape(-1, 2))
-            if k >= len(times):
-                break
+            o = neighbors.observations(rec.obs.get(r, {}).get(t, []))
             out = core.step(t, np.array([[od["x"], od["y"], od["theta"]]]), o, rng, want_belief=core.n_slots > 0)
             me = rec.pose.get(r, {}).get(t)
             if out.belief is not None and me is not None:
                 es = []
-                for nb, s in slots.items():
+                for nb, slot in neighbors.slots.items():
                     other = rec.pose.get(nb, {}).get(t)
-                    if other is None or not out.belief.valid[0, s]:
+                    if other is None or not out.belief.valid[0, slot]:
                         continue
                     truth = np.array(relative_position(np.array(me), np.array(other)))
-                    es.append(float(np.linalg.norm(out.belief.mean[0, s] - truth)))
+                    es.append(float(np.linalg.norm(out.belief.mean[0, slot] - truth)))
                 if es:
                     err[k, i] = np.mean(es)
-            recorded = rec.cmd.get(r, {}).get(int(od["seq"]))  # lockstep: tick k answers the k-th odometry
+            tick = od.get("tick")
+            recorded = rec.cmd.get(r, {}).get(int(od["seq"]) if tick is None else int(tick))
             if recorded is not None:
                 du[k, i] = out.u[0] - recorded[0]
                 dw[k, i] = out.omega[0] - recorded[1]
@@ -132,10 +124,7 @@ def run_variant(rec: Recording, controller: str, particles: int, seed: int) -> V
 
 
 def refilter(path: Path, controllers: list[str], particles: list[int], out: Path, seed: int | None = None) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from services.offline.plots import plot_refilter
 
     rec = load_recording(path)
     seed = rec.scenario.seed if seed is None else seed
@@ -155,21 +144,9 @@ def refilter(path: Path, controllers: list[str], particles: list[int], out: Path
                 row = [v.name, np.nanmean(v.error), np.nanmedian(v.error), np.nanmean(v.error[late]), np.sqrt(np.nanmean(v.du**2)), np.sqrt(np.nanmean(v.dw**2))]
             rows.append(row)
             w.writerow([row[0]] + [f"{x:.6f}" for x in row[1:]])
-    fig, axes = plt.subplots(2, 1, figsize=(7, 6), dpi=110, sharex=True)
-    for v in variants:
-        axes[0].plot(v.times, v.error, label=v.name, lw=1.2)
-        axes[1].plot(v.times, v.du, label=v.name, lw=1.0)
-    axes[0].set_ylabel("estimate error [m]")
-    axes[1].set_ylabel("RMS u - recorded u [m/s]")
-    axes[1].set_xlabel("time [s]")
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend()
-    fig.suptitle(f"{path.name}: the same readings through other filters")
-    fig.tight_layout()
-    fig.savefig(out / "refilter.png")
-    plt.close(fig)
-    lines = [f"{path}: {len(rec.robots)} robots, {len(variants[0].times)} steps; estimate error vs the recorded poses:"]
+    plot_refilter({v.name: (v.times, v.error, v.du) for v in variants}, out / "refilter.png", title=f"{path.name}: the same readings through other filters")
+    skipped = f" ({rec.invalid} invalid readings skipped)" if rec.invalid else ""
+    lines = [f"{path}: {len(rec.robots)} robots, {len(variants[0].times)} steps{skipped}; estimate error vs the recorded poses:"]
     lines.append(f"{'variant':16s} {'mean err':>9s} {'median':>8s} {'last 10 s':>9s} {'RMS du':>8s} {'RMS dw':>8s}")
     for r in rows:
         lines.append(f"{r[0]:16s} {r[1]:9.3f} {r[2]:8.3f} {r[3]:9.3f} {r[4]:8.4f} {r[5]:8.4f}")

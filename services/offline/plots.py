@@ -61,3 +61,22 @@ def plot_trajectories(traj: dict[str, NDArray], path: Path, arena: float, title:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_refilter(variants: dict[str, tuple[NDArray, NDArray, NDArray]], path: Path, title: str = "") -> None:
+    """``swarm refilter``: per variant (times (T,) [s], estimate error (T,) [m], RMS u difference (T,) [m/s])."""
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), dpi=110, sharex=True)
+    for name, (times, error, du) in variants.items():
+        axes[0].plot(times, error, label=name, lw=1.2)
+        axes[1].plot(times, du, label=name, lw=1.0)
+    axes[0].set_ylabel("estimate error [m]")
+    axes[1].set_ylabel("RMS u - recorded u [m/s]")
+    axes[1].set_xlabel("time [s]")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -7,7 +7,7 @@ Publishes every robot's ``pose`` (ground truth), ``obs`` (its range-and-bearing 
   wait for a twist stamped with that tick from every robot whose agent's liveliness token is
   present (at most ``tick_timeout`` seconds; a robot without an answer stands still for the step,
   and an agent whose token disappears is dropped: its robot stops); integrate; repeat. Runs as
-  fast as the agents answer, and reproduces :func:`services.experiment.run_single` exactly.
+  fast as the agents answer, and reproduces :func:`services.offline.experiment.run_single` exactly.
 - ``realtime``: paced by the wall clock; each robot follows its latest command, or stops once that
   command is older than ``cmd_timeout`` (deadman).
 
@@ -21,6 +21,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,7 @@ from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
 
-from .scenario import Scenario
+from services.config.scenario import Scenario
 
 log = logging.getLogger("swarm.simulator")
 
@@ -46,14 +47,14 @@ class SimulatorSettings:
     duration: float | None = None
     cmd_timeout: float = 0.5
     tick_timeout: float = 2.0
-    wait_agents: float = 20.0
+    wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
     speed: float = 1.0  # real-time factor (realtime clock only)
     block: int = 0
 
 
 @dataclass
 class SimResult:
-    """times (T + 1,) [s]; poses (T + 1, N, 3); stats: counters."""
+    """times (T + 1,) [s]; poses (T + 1, N, 3); stats: counters; latency: tick published -> twist received [s]."""
 
     names: list[str]
     times: np.ndarray
@@ -63,7 +64,6 @@ class SimResult:
     dropped_agents: list[str] = field(default_factory=list)
     wall_seconds: float = 0.0
     latency: list[float] = field(default_factory=list)
-    recording: object = None  # (McapSink, Recorder) when `swarm sim --record` recorded the run
 
     @property
     def rmse(self) -> np.ndarray:
@@ -71,6 +71,9 @@ class SimResult:
 
 
 class Simulator:
+    """The simulator on an open session; a context manager that declares its publishers, subscribers and
+    liveliness token on entry and undeclares them on every exit path."""
+
     def __init__(self, session: zenoh.Session, s: SimulatorSettings) -> None:
         if s.clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', not {s.clock!r}")
@@ -80,8 +83,7 @@ class Simulator:
         scn = s.scenario
         self.names = scn.robot_names()
         self.index = {n: i for i, n in enumerate(self.names)}
-        c = scn.controller_index(s.controller)
-        rng_init, self.rng = world_generators(scn.seed, s.block, c)
+        rng_init, self.rng = world_generators(scn.seed, s.block, s.controller)
         self.world = World(scn.world_config(), 1, rng_init)
         self.rejections = Rejections()
         self.cmds: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
@@ -121,7 +123,8 @@ class Simulator:
         self.seq[key] = v + 1
         return v
 
-    def _publish_state(self, obs) -> None:
+    def _publish_state(self, obs, tick: int | None) -> None:
+        """Every robot's odometry, readings (``tick``: the lockstep step they belong to) and pose at this instant."""
         w = self.world
         t = w.t
         pose = w.pose[0]
@@ -139,8 +142,9 @@ class Simulator:
             ]
             k_odom, k_obs, _ = self._pub[name]
             u, om = self.applied[i]
-            k_odom.put(CODECS["odom"].encode(Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th)))
-            k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings)))
+            odom = Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)
+            k_odom.put(CODECS["odom"].encode(odom))
+            k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
             self._publish_pose(i, name)
 
     def _publish_pose(self, i: int, name: str) -> None:
@@ -166,20 +170,27 @@ class Simulator:
 
     # --------------------------------------------------------------- run
 
-    def run(self, stop: threading.Event, on_step: Callable[[int, float, np.ndarray], None] | None = None) -> SimResult:
+    def __enter__(self) -> "Simulator":
         k = self.keys
-        self._pub = {
-            n: (
-                self.session.declare_publisher(k.odom(n), congestion_control=zenoh.CongestionControl.BLOCK),
-                self.session.declare_publisher(k.obs(n), congestion_control=zenoh.CongestionControl.BLOCK),
-                self.session.declare_publisher(k.pose(n), congestion_control=zenoh.CongestionControl.BLOCK),
-            )
-            for n in self.names
-        }
-        clock = self.session.declare_publisher(k.clock(), congestion_control=zenoh.CongestionControl.BLOCK)
-        cmd_sub = self.session.declare_subscriber(k.every("cmd_vel"), self._on_cmd)
-        alive_sub = self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True)
-        token = self.session.liveliness().declare_token(k.alive("world", "simulator"))
+        with ExitStack() as stack:
+
+            def publisher(key: str) -> zenoh.Publisher:
+                return stack.enter_context(self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
+
+            self._pub = {n: (publisher(k.odom(n)), publisher(k.obs(n)), publisher(k.pose(n))) for n in self.names}
+            self._clock = publisher(k.clock())
+            stack.enter_context(self.session.declare_subscriber(k.every("cmd_vel"), self._on_cmd))
+            stack.enter_context(self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True))
+            stack.enter_context(self.session.liveliness().declare_token(k.alive("world", "simulator")))
+            self._stack = stack.pop_all()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def run(self, stop: threading.Event, on_step: Callable[[int, float, np.ndarray], None] | None = None) -> SimResult:
+        """Run the scenario's duration (inside ``with``); ``on_step(step, t, poses (N, 3))`` after each step."""
+        clock = self._clock
         steps = int(round((self.s.duration or self.s.scenario.duration) / self.world.cfg.dt))
         poses = np.empty((steps + 1, len(self.names), 3))
         poses[0] = self.world.pose[0]
@@ -206,9 +217,6 @@ class Simulator:
         finally:
             if self.s.clock == "lockstep":
                 clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=steps, step=steps, dt=self.world.cfg.dt, stop=True)))
-            token.undeclare()
-            alive_sub.undeclare()
-            cmd_sub.undeclare()
         times = np.arange(done + 1) * self.world.cfg.dt
         return SimResult(
             self.names,
@@ -234,7 +242,7 @@ class Simulator:
 
     def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
         obs = self.world.sense(self.rng)
-        self._publish_state(obs)
+        self._publish_state(obs, step)
         t = self.world.t
         t_tick = time.monotonic()
         clock.put(CODECS["clock"].encode(Tick(t=t, seq=step, step=step, dt=self.world.cfg.dt)))
@@ -287,7 +295,7 @@ class Simulator:
                 self._latest[robot] = (twist.u, twist.omega, at)  # type: ignore[index]
                 self.stats["twists"] += 1
         obs = self.world.sense(self.rng)
-        self._publish_state(obs)
+        self._publish_state(obs, None)
         now = time.monotonic()
         u = np.zeros(len(self.names))
         w = np.zeros(len(self.names))

@@ -4,7 +4,7 @@ Zenoh callbacks only queue the raw sample and its receive time; the recorder's o
 (the same validating codecs as every service), converts to JSON and writes. Bad payloads are
 counted and reported, never written as if valid. Chunks are closed on size *and* every
 ``chunk_seconds`` seconds, so a recorder killed with SIGKILL loses at most that last second
-(``swarm record --recover`` rebuilds the file's index). Per-channel message counts and sequence
+(``swarm record --recover``, :func:`services.record.mcap_io.recover`, rebuilds the file's index). Per-channel message counts and sequence
 gaps go into a ``recorder-stats`` metadata record at the end of each file and are printed.
 """
 
@@ -25,7 +25,8 @@ from mcap.writer import CompressionType, IndexType, Writer
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 
-from .mcap_io import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, MANIFEST, STATS, TF_TOPIC, frame_transform, schema_bytes, schema_name, to_ns
+from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
+from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, to_ns
 
 log = logging.getLogger("swarm.record")
 QUEUE_LIMIT = 1_000_000  # samples waiting to be written; past it they are counted as overflow
@@ -210,31 +211,3 @@ def format_stats(sink: McapSink, rejections: Rejections) -> str:
     rej = rejections.by_reason()
     lines.append(f"rejected payloads: {rej or 0}")
     return "\n".join(lines)
-
-
-def recover(broken: Path, fixed: Path) -> tuple[int, int]:
-    """Rewrite every complete record of ``broken`` into a well-formed ``fixed``; (messages, channels)."""
-    from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
-
-    n = 0
-    with open(broken, "rb") as src, open(fixed, "wb") as dst:
-        w = Writer(dst, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
-        w.start(profile="", library="bayesian-rendezvous-swarm (recovered)")
-        schema_map: dict[int, int] = {}
-        channel_map: dict[int, int] = {}
-        try:
-            for rec in StreamReader(src, skip_magic=False).records:
-                if isinstance(rec, Schema) and rec.id not in schema_map:
-                    schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-                elif isinstance(rec, Channel) and rec.id not in channel_map:
-                    channel_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schema_map.get(rec.schema_id, 0), rec.metadata)
-                elif isinstance(rec, Message) and rec.channel_id in channel_map:
-                    w.add_message(channel_map[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
-                    n += 1
-                elif isinstance(rec, Metadata):
-                    w.add_metadata(rec.name, dict(rec.metadata))
-        except Exception as exc:  # the truncated tail
-            log.info("recover: stopped at a truncated record (%s)", type(exc).__name__)
-        w.finish()
-    return n, len(channel_map)

@@ -12,7 +12,7 @@ import zenoh
 from schemas.codec import CODECS
 from schemas.messages import MESSAGE_TYPES
 
-from .mcap_io import read_records
+from services.record.mcap_io import read_records
 
 
 def _matches(topic: str, exprs: list[str]) -> bool:

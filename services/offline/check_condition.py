@@ -5,7 +5,8 @@ possible to use numerical approximation": this module does it. Over G random geo
 at the origin heading along x, K neighbours placed uniformly in a square of side ``arena`` around it),
 it draws D independent noise histories, runs the same :class:`agents.core.agent_step.AgentCore`
 as a robot (``observations`` readings per neighbour of the static geometry, then one control
-step), and compares the Monte Carlo mean of the forward command with the noise-free one of Eq. 6.
+step), and compares the Monte Carlo mean of the forward command with the noise-free one: the same
+control law on the true relative positions (Eq. 6 for rendezvous).
 
 A geometry *violates* the condition when ``E[u~] * u < 0`` by more than three standard errors.
 Geometries with ``|u| < u_min`` (the noise-free robot barely moves: sign undefined) are not judged.
@@ -18,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.core.agent_step import AgentConfig, AgentCore
-from agents.core.belief import Observations
+from agents.core.agent_step import AgentConfig, AgentCore, control
+from agents.core.belief import Moments, Observations
 from agents.core.range_bearing import RangeBearingNoise
 
 
@@ -67,8 +68,13 @@ def check_condition(
     arena: float = 3.0,
     u_min: float = 1e-3,
     obs_period: float = 2.0,
+    formation_distance: float | None = None,
 ) -> ConditionReport:
-    """Run the check; ``cfg.noise`` is both the true noise and the agents' model of it."""
+    """Run the check; ``cfg.noise`` is both the true noise and the agents' model of it.
+
+    The control is the configured law (``cfg.law``), through the same function the agent calls;
+    the formation law needs ``formation_distance`` [m], the desired distance to every neighbour.
+    """
     if geometries < 1 or draws < 2 or observations < 1 or n_neighbors < 1:
         raise ValueError("need geometries >= 1, draws >= 2, observations >= 1 and neighbours >= 1")
     noise: RangeBearingNoise = cfg.noise
@@ -76,11 +82,13 @@ def check_condition(
     xy = rng.uniform(-arena / 2, arena / 2, (geometries, k, 2))
     e = np.hypot(xy[..., 0], xy[..., 1])
     alpha = np.arctan2(xy[..., 1], xy[..., 0])
-    u = cfg.gains.k_u * (e * np.cos(alpha)).sum(-1)
-    omega = cfg.gains.k_omega * np.sin(alpha).sum(-1)
+    distance = None if formation_distance is None else np.full((geometries, k), formation_distance)
+    # the noise-free control: the configured law on the true relative positions (a belief that is a point)
+    exact = Moments(px=xy[..., 0], py=xy[..., 1], cos_a=np.cos(alpha), sin_a=np.sin(alpha), valid=np.ones((geometries, k), bool))
+    u, omega = control(cfg, exact, distance)
     # batch: geometry-major, D agents per geometry, all static at the origin
     a = geometries * draws
-    core = AgentCore(_without_stop_and_go(cfg), np.ones((a, k), bool))
+    core = AgentCore(_without_stop_and_go(cfg), np.ones((a, k), bool), None if distance is None else np.repeat(distance, draws, axis=0))
     odom = np.zeros((a, 3))
     e_b = np.repeat(e, draws, axis=0)
     alpha_b = np.repeat(alpha, draws, axis=0)

@@ -19,6 +19,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,20 +27,18 @@ from numpy.typing import NDArray
 from agents.core.agent_step import CONTROLLERS, AgentCore
 from agents.core.belief import Observations
 from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
-from agents.core.world import World, pairwise_rmse
+from agents.core.world import CONVERGED_RMSE, World, pairwise_rmse, time_below
 
-from .scenario import Scenario
+from services.config.scenario import Scenario
 
 DEFAULT_BLOCK_RUNS = 25
 SUMMARY_TIMES = (10.0, 20.0, 30.0, 60.0)
-CONVERGED_RMSE = 0.2  # [m]
 
 
 def block_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
     """(world init, sensing noise, agent filters) generators of one block and controller (see :mod:`agents.core.seeding`)."""
-    c = CONTROLLERS.index(controller)
-    init, noise = world_generators(seed, block, c)
-    return init, noise, batch_agent_generator(seed, block, c)
+    init, noise = world_generators(seed, block, controller)
+    return init, noise, batch_agent_generator(seed, block, controller)
 
 
 @dataclass
@@ -119,18 +118,13 @@ class ExperimentResult:
             for ts in SUMMARY_TIMES:
                 k = int(round(ts / self.scenario.world.dt))
                 row[f"rmse_{ts:g}s"] = float(mean[k]) if k < mean.size else float("nan")
-            row["t_mean_below_0.2m"] = _first_below(mean, self.times)
-            per_run = np.array([_first_below(x, self.times) for x in r])
+            row["t_mean_below_0.2m"] = time_below(mean, self.times)
+            per_run = np.array([time_below(x, self.times) for x in r])
             reached = np.isfinite(per_run)
             row["median_t_below_0.2m"] = float(np.median(per_run[reached])) if reached.mean() >= 0.5 else float("nan")
             row["frac_below_0.2m_at_end"] = float((r[:, -1] < CONVERGED_RMSE).mean())
             rows.append(row)
         return rows
-
-
-def _first_below(curve: NDArray, times: NDArray, level: float = CONVERGED_RMSE) -> float:
-    below = np.flatnonzero(curve < level)
-    return float(times[below[0]]) if below.size else float("nan")
 
 
 def run_experiment(
@@ -189,8 +183,7 @@ def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None
     This is exactly what a lockstep run over the bus computes (simulator + one agent process per
     robot); it is the reference the distributed run must reproduce. Returns poses (T + 1, N, 3).
     """
-    c = CONTROLLERS.index(controller)
-    rng_init, rng_world = world_generators(scn.seed, block, c)
+    rng_init, rng_world = world_generators(scn.seed, block, controller)
     world = World(scn.world_config(), 1, rng_init)
     n = scn.world.robots
     distance = scn.formation_distances(world.slot_neighbor) if scn.agent.law == "formation" else None
@@ -198,7 +191,7 @@ def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None
         AgentCore(scn.agent_config(controller), world.slot_valid[i : i + 1], None if distance is None else distance[i : i + 1])
         for i in range(n)
     ]
-    rngs = [agent_generator(scn.seed, block, c, i) for i in range(n)]
+    rngs = [agent_generator(scn.seed, block, controller, i) for i in range(n)]
     steps = scn.steps if steps is None else steps
     poses = np.empty((steps + 1, n, 3))
     poses[0] = world.pose[0]
@@ -214,3 +207,35 @@ def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None
         world.step(u, w)
         poses[k + 1] = world.pose[0]
     return poses
+
+
+def format_summary(rows: list[dict[str, object]]) -> str:
+    """The summary table printed at the end of ``swarm experiment``."""
+    head = f"{'controller':10s} {'10 s':>7s} {'20 s':>7s} {'30 s':>7s} {'60 s':>7s}   {'t(mean<0.2m)':>12s} {'runs<0.2m@end':>13s}"
+    lines = ["mean RMSE [m]", head]
+    for r in rows:
+        t = r["t_mean_below_0.2m"]
+        t_txt = "never" if not np.isfinite(t) else f"{t:.1f} s"  # type: ignore[arg-type]
+        lines.append(
+            f"{r['controller']!s:10s} {r['rmse_10s']:7.3f} {r['rmse_20s']:7.3f} {r['rmse_30s']:7.3f} {r['rmse_60s']:7.3f}"
+            f"   {t_txt:>12s} {100 * r['frac_below_0.2m_at_end']:12.1f}%"  # type: ignore[operator]
+        )
+    return "\n".join(lines)
+
+
+def write_outputs(res: ExperimentResult, out: Path, trajectories: bool = False) -> list[Path]:
+    """scenario.toml, rmse.csv, summary.csv, rmse.png and (``trajectories``) run 0's paths; the paths written."""
+    from services.config.scenario import encode_scenario
+    from services.offline.plots import plot_rmse, plot_trajectories
+    from services.offline.results import write_rmse_csv, write_rows_csv
+
+    scn = res.scenario
+    (out / "scenario.toml").write_text(encode_scenario(scn))
+    write_rmse_csv(out / "rmse.csv", res.times, {c: res.rmse[c] for c in res.controllers})
+    write_rows_csv(out / "summary.csv", res.summary())
+    plot_rmse(res.times, res.rmse, out / "rmse.png", title=scn.description or scn.name)
+    written = [out / n for n in ("scenario.toml", "rmse.csv", "summary.csv", "rmse.png")]
+    if trajectories:
+        plot_trajectories(res.trajectory, out / "trajectories.png", scn.world.arena, title=f"{scn.name}: run 0")
+        written.append(out / "trajectories.png")
+    return written

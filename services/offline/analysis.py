@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.core.world import pairwise_rmse
+from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 
-from .mcap_io import MANIFEST, read_metadata, read_records
+from services.record.mcap_io import MANIFEST, read_metadata, read_records
 
 
 def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], NDArray, NDArray]:
@@ -32,20 +32,17 @@ def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], 
 
 
 def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
-    from .plots import plot_rmse, plot_trajectories
+    from services.offline.plots import plot_rmse, plot_trajectories
+    from services.offline.results import write_rmse_csv
 
     robots, times, poses = poses_from_recording(path, recover)
     meta = read_metadata(path, recover=recover).get(MANIFEST, {})
     label = meta.get("controllers", "recorded")
     rmse = pairwise_rmse(poses)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "rmse.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["time", "controller", "mean", "std"])
-        for t, r in zip(times, rmse):
-            w.writerow([f"{t:.3f}", label, f"{r:.6f}", "0.000000"])
-    below = np.flatnonzero(rmse < 0.2)
-    conv = f"{times[below[0]]:.2f} s" if below.size else "never"
+    write_rmse_csv(out / "rmse.csv", times, {label: rmse[None]})
+    t_conv = time_below(rmse, times)
+    conv = f"{t_conv:.2f} s" if np.isfinite(t_conv) else "never"
     plot_rmse(times, {label: rmse[None]}, out / "rmse.png", title=f"{path.name}: RMSE")
     plot_trajectories({label: poses}, out / "trajectories.png", 3.0, title=f"{path.name}: paths")
     with open(out / "summary.csv", "w", newline="") as f:
@@ -54,6 +51,6 @@ def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
         w.writerow([len(robots), len(times), f"{times[0]:.3f}", f"{times[-1]:.3f}", f"{rmse[0]:.6f}", f"{rmse[-1]:.6f}", conv])
     return (
         f"{path}: {len(robots)} robots ({', '.join(robots)}), {len(times)} pose samples from {times[0]:.2f} to {times[-1]:.2f} s\n"
-        f"RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below 0.2 m {'at ' + conv if below.size else 'never'}\n"
+        f"RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below {CONVERGED_RMSE:g} m {'at ' + conv if np.isfinite(t_conv) else 'never'}\n"
         f"wrote {out / 'rmse.csv'}, {out / 'summary.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}"
     )

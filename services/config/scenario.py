@@ -15,15 +15,26 @@ import msgspec
 import numpy as np
 
 from agents.core.agent_step import CONTROLLERS, AgentConfig
-from agents.core.control_laws import Gains, square_offsets
-from agents.core.graphs import GraphError, complete, cycle, from_edges, range_limited
-from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
+from agents.core.control_laws import LAWS, Gains, square_offsets
+from agents.core.graphs import GRAPH_KINDS, GraphError, make_graph
+from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
 from agents.core.range_bearing import PAPER_MEASURED_COVARIANCE, RangeBearingNoise
+from agents.core.resampling import SCHEMES
+from agents.core.seeding import robot_index_from_name
 from agents.core.world import WorldConfig
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Probability = Annotated[float, msgspec.Meta(ge=0, lt=1)]
+
+# A scenario file's words for the actuator limits, and the core's saturation mode each one means.
+SATURATIONS = {"khepera3": "wheels", "forward": "forward", "none": "none"}
+# The enumerations a file may use are the core's own tables: one list of names, in the core.
+Controller = Literal[CONTROLLERS]  # type: ignore[valid-type]
+Law = Literal[LAWS]  # type: ignore[valid-type]
+GraphKind = Literal[GRAPH_KINDS]  # type: ignore[valid-type]
+Resampling = Literal[tuple(SCHEMES)]  # type: ignore[valid-type]
+SaturationName = Literal[tuple(SATURATIONS)]  # type: ignore[valid-type]
 
 
 class ScenarioError(ValueError):
@@ -38,7 +49,7 @@ class WorldSection(_Base):
     """The simulated world. Units: m, s, Hz, rad."""
 
     robots: Annotated[int, msgspec.Meta(ge=2, le=10_000)] = 4
-    dt: Positive = 0.064
+    dt: Positive = DEFAULT_DT
     arena: Positive = 3.0
     obs_rate: Positive = 0.5
     max_range: Positive | None = None
@@ -46,11 +57,11 @@ class WorldSection(_Base):
     diameter: NonNegative = 0.0
     # "khepera3": wheel speeds <= 0.3 m/s (speed-regulated Khepera III); "forward": clip u and omega;
     # "none": the unbounded kinematic point of Eq. 8.
-    saturation: Literal["khepera3", "forward", "none"] = "khepera3"
+    saturation: SaturationName = "khepera3"
     max_speed: Positive = KHEPERA3_MAX_WHEEL_SPEED
     max_turn_rate: Positive | None = None
     axle: Positive = KHEPERA3_AXLE
-    graph: Literal["complete", "cycle", "directed-cycle", "range", "edges"] = "complete"
+    graph: GraphKind = "complete"
     graph_range: Positive | None = None
     edges: list[tuple[int, int]] | None = None
     initial_poses: list[tuple[float, float, float]] | None = None
@@ -69,13 +80,13 @@ class NoiseSection(_Base):
 class AgentSection(_Base):
     """The agents' estimator and control law."""
 
-    law: Literal["rendezvous", "formation", "pursuit"] = "rendezvous"
+    law: Law = "rendezvous"
     k_u: Positive = 0.5
     k_omega: Positive = 2.0
     particles: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = 512
     walk_sigma: NonNegative = 0.1
     resample_threshold: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.5
-    resampling: Literal["systematic", "stratified", "multinomial"] = "systematic"
+    resampling: Resampling = "systematic"
     # stop-and-go [s] (Remark 2); "default": 2 s for basic, none for the others; "none": never stop
     max_obs_age: Positive | Literal["default", "none"] = "default"
     formation_diagonal: Positive = 0.6
@@ -90,7 +101,7 @@ class Scenario(_Base):
     seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     runs: Annotated[int, msgspec.Meta(ge=1)] = 1000
     duration: Positive = 60.0
-    controllers: list[Literal["basic", "motion", "bayesian", "ukf"]] = msgspec.field(
+    controllers: list[Controller] = msgspec.field(
         default_factory=lambda: ["basic", "motion", "bayesian"]
     )
     world: WorldSection = msgspec.field(default_factory=WorldSection)
@@ -102,11 +113,6 @@ class Scenario(_Base):
     def robot_names(self) -> list[str]:
         """Bus names of the simulated robots: r0, r1, ..."""
         return [f"r{i}" for i in range(self.world.robots)]
-
-    def controller_index(self, controller: str) -> int:
-        from agents.core.agent_step import CONTROLLERS as _C
-
-        return _C.index(controller)
 
     @property
     def steps(self) -> int:
@@ -125,30 +131,23 @@ class Scenario(_Base):
 
     def adjacency(self, initial_xy: np.ndarray | None = None) -> np.ndarray:
         w = self.world
+        # name the file's keys before the core checks the rest
+        if w.graph == "edges" and not w.edges:
+            raise ScenarioError("world.edges: graph = 'edges' needs a list of [i, j] pairs")
+        if w.graph == "range" and w.graph_range is None:
+            raise ScenarioError("world.graph_range: graph = 'range' needs graph_range [m]")
+        if w.graph == "range" and w.initial_poses is None:
+            raise ScenarioError("world.initial_poses: graph = 'range' is fixed from the initial poses; give them")
+        positions = None if w.initial_poses is None else np.asarray(w.initial_poses)[:, :2]
         try:
-            if w.graph == "complete":
-                return complete(w.robots)
-            if w.graph == "cycle":
-                return cycle(w.robots)
-            if w.graph == "directed-cycle":
-                return cycle(w.robots, directed=True)
-            if w.graph == "edges":
-                if not w.edges:
-                    raise ScenarioError("world.edges: graph = 'edges' needs a list of [i, j] pairs")
-                return from_edges(w.robots, w.edges)
-            if w.graph_range is None:
-                raise ScenarioError("world.graph_range: graph = 'range' needs graph_range [m]")
-            if w.initial_poses is None:
-                raise ScenarioError("world.initial_poses: graph = 'range' is fixed from the initial poses; give them")
-            return range_limited(np.asarray(w.initial_poses)[:, :2], w.graph_range)
+            return make_graph(w.graph, w.robots, edges=w.edges, positions=positions, max_range=w.graph_range)
         except GraphError as exc:
             raise ScenarioError(f"world.graph: {exc}") from None
 
     def saturation(self) -> Saturation:
         w = self.world
         turn = math.inf if w.max_turn_rate is None else w.max_turn_rate
-        mode = {"khepera3": "wheels", "forward": "forward", "none": "none"}[w.saturation]
-        return Saturation(mode=mode, max_speed=w.max_speed, max_turn_rate=turn, axle=w.axle)
+        return Saturation(mode=SATURATIONS[w.saturation], max_speed=w.max_speed, max_turn_rate=turn, axle=w.axle)
 
     def world_config(self) -> WorldConfig:
         w = self.world
@@ -197,6 +196,31 @@ class Scenario(_Base):
         n = self.world.robots
         return np.linalg.norm(off[np.arange(n)[:, None]] - off[slot_neighbor], axis=-1)
 
+    def agent_wiring(self, robot: str, graph: bool = True) -> tuple[list[str] | None, dict[str, float] | None, int]:
+        """How robot ``robot``'s agent is wired in this scenario: (neighbour slot order, formation distance [m] per
+        neighbour, robot index of its random stream).
+
+        For one of the scenario's robots (``r0``..``rN-1``) with ``graph``: its neighbours in the graph's
+        order, as the simulator's slots, and its index. Otherwise (a real robot, or ``graph`` false):
+        no fixed neighbours (they are added as they are first seen), every other scenario robot's
+        formation distance, and the index derived from the name.
+        """
+        names = self.robot_names()
+        inside = robot in names
+        distance = None
+        if self.agent.law == "formation":
+            if not inside:
+                raise ScenarioError(f"the formation law assigns places to the scenario's robots {names[0]}..{names[-1]}, not {robot!r}")
+            i = names.index(robot)
+            off = square_offsets(len(names), self.agent.formation_diagonal)
+            distance = {names[j]: float(np.linalg.norm(off[i] - off[j])) for j in range(len(names)) if j != i}
+        if inside and graph:
+            adjacency = self.world_config().adjacency
+            assert adjacency is not None
+            i = names.index(robot)
+            return [names[j] for j in np.flatnonzero(adjacency[i])], distance, i
+        return None, distance, robot_index_from_name(robot)
+
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file; ScenarioError names the file and the key."""
@@ -215,9 +239,6 @@ def decode_scenario(data: bytes | str, origin: str = "scenario") -> Scenario:
         raise ScenarioError(f"{origin}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{origin}: not valid TOML: {exc}") from None
-    unknown = [c for c in scn.controllers if c not in CONTROLLERS]
-    if unknown:
-        raise ScenarioError(f"{origin}: controllers: unknown {unknown}")
     try:
         scn.world_config()  # graph, poses and noise checks, with key names
     except ScenarioError as exc:

@@ -1,0 +1,114 @@
+"""The lockstep inbox: which tick's inputs have arrived, which tick can be answered, what is stale.
+
+Sans-IO: the agent's loop hands it decoded messages (in any order) and asks for the ticks that
+are ready; no Zenoh, no threads, no clock, so every path is unit-tested by feeding messages.
+
+A tick is ready when its odometry and its readings message have both arrived. They are matched
+to the tick by their ``tick`` field (the simulator stamps both with the step); a publisher that
+does not send the field is matched by time stamp, which holds only while one process stamps all
+three from one float. Ticks are served in order; once a newer tick is ready, older ticks whose
+inputs never came (lost, or published before this agent subscribed) are skipped and counted, and
+inputs of ticks that can no longer be served are dropped and counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from schemas.messages import Odometry, RangeBearing, Tick
+
+COUNTERS = ("skipped_ticks", "late_ticks", "dropped_inputs", "duplicate_inputs")
+
+
+@dataclass(frozen=True)
+class ReadyTick:
+    tick: Tick
+    odom: Odometry
+    obs: RangeBearing
+
+
+def _key(m: Odometry | RangeBearing) -> tuple[str, float]:
+    return ("tick", m.tick) if m.tick is not None else ("t", m.t)
+
+
+class LockstepInbox:
+    """stats: ``skipped_ticks`` (never answered), ``late_ticks`` (times more than one tick was waiting),
+    ``dropped_inputs`` (inputs of ticks already passed), ``duplicate_inputs`` (a second message for one tick: the newer kept)."""
+
+    def __init__(self, stats: dict[str, int] | None = None) -> None:
+        self.ticks: list[Tick] = []
+        self.odom: dict[tuple[str, float], Odometry] = {}
+        self.obs: dict[tuple[str, float], RangeBearing] = {}
+        self.stats = stats if stats is not None else {}
+        for k in COUNTERS:
+            self.stats.setdefault(k, 0)
+        self._served: Tick | None = None
+
+    def _passed(self, key: tuple[str, float]) -> bool:
+        last = self._served
+        if last is None:
+            return False
+        return key[1] <= (last.step if key[0] == "tick" else last.t)
+
+    def _put(self, table: dict, m: Odometry | RangeBearing) -> None:
+        key = _key(m)
+        if self._passed(key):
+            self.stats["dropped_inputs"] += 1
+            return
+        if key in table:
+            self.stats["duplicate_inputs"] += 1
+        table[key] = m
+
+    def add_odom(self, m: Odometry) -> None:
+        self._put(self.odom, m)
+
+    def add_obs(self, m: RangeBearing) -> None:
+        self._put(self.obs, m)
+
+    def add_tick(self, tick: Tick) -> None:
+        if self._served is not None and tick.step <= self._served.step:
+            self.stats["skipped_ticks"] += 1  # a repeated or out-of-order tick: its step was answered or skipped
+            return
+        self.ticks.append(tick)
+        self.ticks.sort(key=lambda tk: tk.step)
+
+    def _inputs(self, tick: Tick) -> tuple[tuple[str, float] | None, tuple[str, float] | None]:
+        def find(table: dict) -> tuple[str, float] | None:
+            for key in (("tick", tick.step), ("t", tick.t)):
+                if key in table:
+                    return key
+            return None
+
+        return find(self.odom), find(self.obs)
+
+    @property
+    def waiting(self) -> bool:
+        """A tick is waiting for inputs that have not arrived."""
+        return bool(self.ticks)
+
+    def ready(self) -> list[ReadyTick]:
+        """The ticks that can be answered now, oldest first (each returned once)."""
+        complete = [j for j, tk in enumerate(self.ticks) if None not in self._inputs(tk)]
+        if not complete:
+            return []
+        if complete[0] > 0:
+            self.stats["skipped_ticks"] += complete[0]
+            del self.ticks[: complete[0]]
+        if len(self.ticks) > 1:
+            self.stats["late_ticks"] += 1
+        out: list[ReadyTick] = []
+        while self.ticks:
+            k_odom, k_obs = self._inputs(self.ticks[0])
+            if k_odom is None or k_obs is None:
+                break
+            tick = self.ticks.pop(0)
+            out.append(ReadyTick(tick, self.odom.pop(k_odom), self.obs.pop(k_obs)))
+            self._served = tick
+            self._forget_passed()
+        return out
+
+    def _forget_passed(self) -> None:
+        for table in (self.odom, self.obs):
+            for key in [key for key in table if self._passed(key)]:
+                del table[key]
+                self.stats["dropped_inputs"] += 1

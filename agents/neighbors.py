@@ -1,0 +1,95 @@
+"""A robot's neighbours: which filter slot each one has, and its readings as the core's observations.
+
+Sans-IO and shared by the agent process and ``swarm refilter``, so an offline re-run folds the
+readings in exactly as the live agent did: the same slots in the same order, and the same rule
+when one step holds two readings of one neighbour (the newer one wins).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from agents.core.agent_step import AgentConfig, AgentCore
+from agents.core.belief import Observations
+from schemas.messages import Reading
+
+log = logging.getLogger("swarm.agent")
+MAX_NEIGHBORS = 64  # neighbours met on the fly; each costs a filter (512 particles)
+COUNTERS = ("readings", "superseded", "not_neighbor", "too_many_neighbors")
+
+
+class Neighbors:
+    """The core of one robot (a batch of one) and its neighbour slots.
+
+    neighbors: fixed slot order (a scenario's graph), or None to add a neighbour when it is first seen
+    (at most ``MAX_NEIGHBORS``). formation_distance [m] per neighbour name, for the formation law.
+    reject(reason, detail): told of every reading that is not used (counted in ``stats`` too).
+    """
+
+    def __init__(
+        self,
+        robot: str,
+        cfg: AgentConfig,
+        neighbors: list[str] | None,
+        formation_distance: dict[str, float] | None = None,
+        stats: dict[str, int] | None = None,
+        reject: Callable[[str, str], None] | None = None,
+    ) -> None:
+        names = list(neighbors or [])
+        if robot in names:
+            raise ValueError(f"robot {robot} cannot be its own neighbour")
+        if cfg.law == "formation" and not formation_distance:
+            raise ValueError("the formation law needs formation distances per neighbour")
+        self.robot = robot
+        self.distance = formation_distance or {}
+        self.fixed = neighbors is not None
+        self.slots: dict[str, int] = {n: k for k, n in enumerate(names)}
+        dist = np.array([[self.distance.get(n, 0.0) for n in names]]) if cfg.law == "formation" else None
+        self.core = AgentCore(cfg, np.ones((1, len(names)), bool), dist)
+        self.stats = stats if stats is not None else {}
+        for k in COUNTERS:
+            self.stats.setdefault(k, 0)
+        self._reject = reject or (lambda reason, detail: None)
+
+    def names(self) -> dict[int, str]:
+        """Slot -> neighbour name."""
+        return {k: n for n, k in self.slots.items()}
+
+    def slot(self, neighbor: str) -> int | None:
+        """The slot of ``neighbor``, a new one for a neighbour first seen, or None (counted) if it cannot have one."""
+        k = self.slots.get(neighbor)
+        if k is not None:
+            return k
+        if self.fixed or neighbor == self.robot:
+            self.stats["not_neighbor"] += 1
+            self._reject("not-a-neighbour", f"reading of {neighbor!r}")
+            return None
+        k = self.core.n_slots
+        if k >= MAX_NEIGHBORS:
+            self.stats["too_many_neighbors"] += 1
+            self._reject("too-many-neighbours", f"reading of {neighbor!r}: {k} neighbours already")
+            return None
+        self.core.add_slots(1, self.distance.get(neighbor, 0.0))
+        self.slots[neighbor] = k
+        log.info("%s: new neighbour %s in slot %d", self.robot, neighbor, k)
+        return k
+
+    def observations(self, readings: Iterable[Reading]) -> Observations:
+        """One step's readings as observations of agent 0; of two readings of one neighbour the newer wins."""
+        latest: dict[int, Reading] = {}
+        for r in readings:
+            k = self.slot(r.neighbor)
+            if k is None:
+                continue
+            if k in latest:
+                self.stats["superseded"] += 1
+                if r.t < latest[k].t:
+                    continue
+            latest[k] = r
+        self.stats["readings"] += len(latest)
+        slots = np.fromiter(latest.keys(), np.intp, len(latest))
+        z = np.array([[r.range, r.bearing] for r in latest.values()]).reshape(-1, 2)
+        return Observations(np.zeros(len(slots), np.intp), slots, z)

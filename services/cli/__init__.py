@@ -1,0 +1,81 @@
+"""The ``swarm`` command: a registry of commands, one module per command.
+
+Every command module has ``NAME``, ``HELP`` (one line for ``swarm --help``), ``DESCRIPTION``,
+``add_arguments(parser)`` and ``run(args) -> int``. ``run`` only builds its service's settings
+from the arguments and calls the service; what a command does lives in the service.
+Modules are imported when the parser is built, but each imports its service (numpy, zenoh,
+matplotlib) only inside ``run``, so ``swarm --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+from services.config.scenario import ScenarioError
+from services.config.zenoh_config import ZenohSetupError
+
+from .common import CLIError
+
+# in the order `swarm --help` lists them
+COMMANDS = (
+    "sim",
+    "agent",
+    "simulator",
+    "router",
+    "record",
+    "replay",
+    "analyze",
+    "refilter",
+    "experiment",
+    "check_condition",
+    "schema",
+)
+
+
+def command_modules() -> list[ModuleType]:
+    return [importlib.import_module(f"{__name__}.{name}") for name in COMMANDS]
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("bayesian-rendezvous-swarm")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarm",
+        description="Bayesian rendezvous (Gowal & Martinoli, IROS 2011) for robot swarms on Zenoh: the simulated swarm, "
+        "one robot's agent, the simulator and router services, MCAP recording, replay and analysis, and the paper's "
+        "Monte Carlo experiments. Every command has --help.",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for mod in command_modules():
+        cp = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.DESCRIPTION)
+        mod.add_arguments(cp)
+        cp.set_defaults(func=mod.run)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except (CLIError, ScenarioError, ZenohSetupError) as exc:
+        print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"swarm {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,78 @@
+"""``swarm agent``: one robot's agent (Bayes filter + control law) on its own Zenoh keys."""
+
+from __future__ import annotations
+
+import argparse
+
+from agents.core.agent_step import CONTROLLERS
+from agents.core.kinematics import DEFAULT_DT
+
+from .common import CLIError, add_log_level, one_controller, positive_float
+
+NAME = "agent"
+HELP = "run one robot's agent: Bayes filter + control law on its own Zenoh keys"
+DESCRIPTION = (
+    "Subscribe to swarm/<swarm>/<robot>/obs, odom and the clock; publish cmd_vel and belief; "
+    "declare swarm/<swarm>/<robot>/alive/agent. SIGINT/SIGTERM publish a zero twist and exit 0."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.zenoh_config import add_zenoh_arguments
+
+    p.add_argument("--robot", required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
+    p.add_argument("--swarm", default="demo", help="swarm name in the keys (default demo)")
+    p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
+    p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime", help="react in real time or answer the simulator's ticks")
+    p.add_argument("--period", type=positive_float, default=DEFAULT_DT, help=f"real-time control period [s] (default {DEFAULT_DT})")
+    p.add_argument("--belief-every", type=int, default=4, help="publish the belief every N steps, 0 = never (default 4)")
+    p.add_argument("--sigma-range", type=positive_float, help="range noise of the board [m] (overrides the scenario)")
+    p.add_argument("--sigma-bearing", type=positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
+    p.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
+    p.add_argument("--status-every", type=positive_float, default=10.0, help="log a status line with counters every S seconds (default 10)")
+    add_log_level(p, "info")
+    add_zenoh_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    import msgspec
+
+    from agents.node import AgentNode
+    from agents.settings import AgentSettings
+    from schemas.keys import check_name
+    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.scenario import Scenario, load_scenario
+    from services.config.zenoh_config import options_from_args
+
+    setup_logging(args.log_level)
+    try:
+        check_name(args.robot, "robot")
+        check_name(args.swarm, "swarm")
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    scn = load_scenario(args.scenario) if args.scenario else Scenario()
+    if args.sigma_range is not None or args.sigma_bearing is not None:
+        noise = msgspec.structs.replace(
+            scn.noise,
+            sigma_range=args.sigma_range or scn.noise.sigma_range,
+            sigma_bearing=args.sigma_bearing or scn.noise.sigma_bearing,
+            covariance=None,
+            measured=False,
+        )
+        scn = msgspec.structs.replace(scn, noise=noise)
+    settings = AgentSettings.from_scenario(
+        scn,
+        args.robot,
+        controller=args.controller or (scn.controllers[0] if args.scenario else "bayesian"),
+        seed=args.seed,
+        graph=bool(args.scenario),  # without a scenario, neighbours are added as they are first seen
+        swarm=args.swarm,
+        clock=args.clock,
+        period=args.period,
+        belief_every=args.belief_every,
+        status_every=args.status_every,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        return AgentNode(sess, settings).run(stop)

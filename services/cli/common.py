@@ -1,0 +1,113 @@
+"""What the command modules share: the user-error type, argument types, and scenario resolution from flags.
+
+Nothing here knows what a command does; it only turns text on the command line into settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from typing import TypeVar
+
+import msgspec
+import numpy as np
+
+from agents.core.agent_step import CONTROLLERS
+from services.config.scenario import PROFILES, Scenario, decode_scenario, encode_scenario, load_scenario
+
+V = TypeVar("V")
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def controllers(text: str) -> list[str]:
+    """An argparse type: a comma-separated list of controllers, every one known."""
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in CONTROLLERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown controller(s) {bad or text!r}; choose from {','.join(CONTROLLERS)}")
+    return names
+
+
+def one_controller(text: str) -> str:
+    """An argparse type: exactly one controller (a command that runs one estimator refuses a list)."""
+    names = controllers(text)
+    if len(names) != 1:
+        raise argparse.ArgumentTypeError(f"expected one controller, got {len(names)} ({text!r}); every agent of this command runs the same one")
+    return names[0]
+
+
+def number(convert: Callable[[str], V], ok: Callable[[V], bool], what: str) -> Callable[[str], V]:
+    """An argparse type: ``convert`` the text, then require ``ok`` of the value, else say ``what`` was expected."""
+
+    def parse(text: str) -> V:
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+
+    return parse
+
+
+positive_int = number(int, lambda v: v >= 1, "a positive integer")
+positive_float = number(float, lambda v: v > 0 and bool(np.isfinite(v)), "a positive number")
+nonneg_float = number(float, lambda v: v >= 0 and bool(np.isfinite(v)), "a number >= 0")
+
+
+def add_log_level(p: argparse.ArgumentParser, default: str = "info") -> None:
+    p.add_argument("--log-level", default=default, choices=("debug", "info", "warning", "error"), help=f"(default {default})")
+
+
+def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """A built-in profile as a positional name, or --scenario FILE."""
+    p.add_argument("profile", nargs="?", help=f"built-in scenario: {', '.join(PROFILES)} (default fig6b)")
+    p.add_argument("--scenario", metavar="FILE.toml", help="scenario file instead of a profile (see swarm experiment --dump-scenario)")
+
+
+def revalidated(scn: Scenario, changes: dict[str, object]) -> Scenario:
+    """Apply command-line overrides, then decode again so they obey the same constraints as a file."""
+    if not changes:
+        return scn
+    return decode_scenario(encode_scenario(msgspec.structs.replace(scn, **changes)), "command line")
+
+
+def resolve_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario named by ``profile`` / ``--scenario``, with the overrides the command has flags for
+    (``--runs``, ``--seed``, ``--duration``, ``--controller``, ``--particles``, ``--walk-sigma``)."""
+    if args.scenario and args.profile:
+        raise CLIError("give either a profile name or --scenario FILE, not both")
+    if args.scenario:
+        scn = load_scenario(args.scenario)
+    else:
+        name = args.profile or "fig6b"
+        if name not in PROFILES:
+            raise CLIError(f"unknown profile {name!r}; choose from {', '.join(PROFILES)} or give --scenario FILE")
+        scn = PROFILES[name]
+    changes: dict[str, object] = {}
+    for key in ("runs", "seed", "duration"):
+        if getattr(args, key, None) is not None:
+            changes[key] = getattr(args, key)
+    controller = getattr(args, "controller", None)
+    if controller:
+        changes["controllers"] = [controller] if isinstance(controller, str) else controller
+    agent_changes = {}
+    if getattr(args, "particles", None) is not None:
+        agent_changes["particles"] = args.particles
+    if getattr(args, "walk_sigma", None) is not None:
+        agent_changes["walk_sigma"] = args.walk_sigma
+    if agent_changes:
+        changes["agent"] = msgspec.structs.replace(scn.agent, **agent_changes)
+    return revalidated(scn, changes)
+
+
+def noise_text(scn: Scenario) -> str:
+    n = scn.noise_model()
+    cov = np.asarray(n.covariance)
+    if cov[0, 1] == 0:
+        return f"sigma_range {n.sigma_range:g} m, sigma_bearing {n.sigma_bearing:g} rad"
+    return f"covariance {cov.tolist()}"

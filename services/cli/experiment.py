@@ -1,0 +1,76 @@
+"""``swarm experiment``: the paper's simulations, reproduced by the vectorised Monte Carlo engine."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from services.config.scenario import PROFILES, encode_scenario
+
+from .common import CLIError, controllers, noise_text, nonneg_float, positive_float, positive_int, resolve_scenario
+
+NAME = "experiment"
+HELP = "reproduce the paper's simulations (Fig. 6b, 6c, ...) with a vectorised Monte Carlo engine"
+DESCRIPTION = (
+    "Run R runs of every selected controller in one vectorised batch and write rmse.csv "
+    "(time,controller,mean,std), summary.csv, rmse.png and, with --trajectories, trajectories.png. "
+    "Same seed, same numbers."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.offline.experiment import DEFAULT_BLOCK_RUNS
+
+    from .common import add_scenario_arguments
+
+    add_scenario_arguments(p)
+    p.add_argument("--runs", type=positive_int, help="runs per controller (default: the scenario's, 1000)")
+    p.add_argument("--seed", type=int, help="master seed (default: the scenario's, 0)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds per run (default 60)")
+    p.add_argument("--controller", type=controllers, help="comma-separated, e.g. basic,motion,bayesian,ukf")
+    p.add_argument("--particles", type=positive_int, help="particles per neighbour for bayesian (default 512)")
+    p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/<scenario name>)")
+    p.add_argument("--trajectories", action="store_true", help="also plot run 0's paths (like Fig. 3)")
+    p.add_argument("--jobs", type=positive_int, help="worker processes (default: one per core)")
+    p.add_argument("--block-runs", type=positive_int, default=DEFAULT_BLOCK_RUNS,
+                   help=f"runs per vectorised batch (part of the seed's meaning; default {DEFAULT_BLOCK_RUNS})")  # fmt: skip
+    p.add_argument("--dump-scenario", action="store_true", help="print the resolved scenario as TOML and exit")
+    p.add_argument("--list", action="store_true", help="list the built-in profiles and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.list:
+        for name, scn in PROFILES.items():
+            print(f"{name:10s} {scn.description}")
+        return 0
+    scn = resolve_scenario(args)
+    if args.dump_scenario:
+        sys.stdout.write(encode_scenario(scn))
+        return 0
+    from tqdm import tqdm
+
+    from services.offline.experiment import format_summary, run_experiment, write_outputs
+
+    out = Path(args.out or f"out/{scn.name}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CLIError(f"cannot create output folder {out}: {exc.strerror}") from None
+    print(
+        f"{scn.name}: {scn.runs} runs x {', '.join(scn.controllers)}; {scn.world.robots} robots, "
+        f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",
+        flush=True,
+    )
+    bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
+    res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
+    bar.close()
+    written = write_outputs(res, out, trajectories=args.trajectories)
+    print(format_summary(res.summary()))
+    updates = res.particle_updates()
+    rate = f", {updates / res.wall_seconds / 1e6:.1f} M particle updates/s" if updates else ""
+    print(f"wall time {res.wall_seconds:.1f} s on {res.jobs} worker(s){rate}")
+    print(f"wrote {', '.join(str(w) for w in written)}")
+    return 0

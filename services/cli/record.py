@@ -1,0 +1,66 @@
+"""``swarm record``: the swarm's keys into MCAP; ``--recover`` rebuilds a file whose recorder was killed."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import CLIError, add_log_level, positive_float
+
+NAME = "record"
+HELP = "record the swarm's keys into MCAP (JSON + JSON Schema; Foxglove and the mcap CLI read it)"
+DESCRIPTION = (
+    "Subscribe to every key of the swarm (or --key expressions) and write MCAP: one channel per key, "
+    "zstd chunks closed every second, message and chunk indexes, a run manifest and per-channel counts and "
+    "sequence gaps. SIGINT/SIGTERM finish the file. --recover rebuilds a file whose recorder was killed."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.zenoh_config import add_zenoh_arguments
+
+    p.add_argument("out", nargs="?", metavar="OUT.mcap")
+    p.add_argument("--key", action="append", default=[], metavar="EXPR", help="key expression to record (repeatable; default swarm/<swarm>/**)")
+    p.add_argument("--swarm", default="demo")
+    p.add_argument("--split-size", type=positive_float, metavar="MB", help="start a new file after this many megabytes")
+    p.add_argument("--split-duration", type=positive_float, metavar="S", help="start a new file after this many seconds")
+    p.add_argument("--chunk-seconds", type=positive_float, default=1.0, help="close a chunk at least this often (default 1 s)")
+    p.add_argument("--recover", nargs=2, metavar=("BROKEN", "FIXED"), help="rewrite the readable part of a broken file")
+    add_log_level(p, "info")
+    add_zenoh_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from schemas.keys import Keys
+    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.zenoh_config import options_from_args
+    from services.record.mcap_io import recover
+    from services.record.recorder import Recorder, RecorderSettings, format_stats
+
+    setup_logging(args.log_level)
+    if args.recover:
+        broken, fixed = Path(args.recover[0]), Path(args.recover[1])
+        if not broken.exists():
+            raise CLIError(f"no such file: {broken}")
+        n, ch = recover(broken, fixed)
+        print(f"recovered {n} messages on {ch} channels from {broken} into {fixed}")
+        return 0
+    if not args.out:
+        raise CLIError("give the output file: swarm record OUT.mcap (or --recover BROKEN FIXED)")
+    keys = Keys(args.swarm)
+    settings = RecorderSettings(
+        out=Path(args.out),
+        swarm=args.swarm,
+        keys=list(args.key),
+        manifest={"recorded_by": "swarm record", "swarm": args.swarm, "keys": ",".join(args.key) or keys.all()},
+        split_size=int(args.split_size * 1e6) if args.split_size else None,
+        split_duration=args.split_duration,
+        chunk_seconds=args.chunk_seconds,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        rec = Recorder(sess, settings)
+        print(f"recording {', '.join(args.key) or keys.all()} into {args.out} (Ctrl-C to stop)", flush=True)
+        sink = rec.run(stop)
+    print(format_stats(sink, rec.rejections))
+    return 0

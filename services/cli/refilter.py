@@ -1,0 +1,40 @@
+"""``swarm refilter``: a recording's readings through other filters, side by side."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import CLIError, controllers, positive_int
+
+NAME = "refilter"
+HELP = "re-run a recording's readings through other filters, side by side"
+DESCRIPTION = (
+    "Run the agent core offline over each robot's recorded readings and odometry for every variant, "
+    "and report each variant's estimate error against the recorded poses and its commands against the recorded ones."
+)
+
+
+def _particle_counts(text: str) -> list[int]:
+    return [positive_int(p.strip()) for p in text.split(",")]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", metavar="IN.mcap")
+    p.add_argument("--controller", type=controllers, default=["bayesian", "motion", "ukf"], help="comma-separated (default bayesian,motion,ukf)")
+    p.add_argument("--particles", type=_particle_counts, default=[512], help="comma-separated particle counts for bayesian (default 512)")
+    p.add_argument("--seed", type=int, help="seed of the filters' streams (default: the recording's)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/<name>-refilter)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.offline.refilter import refilter
+
+    if not Path(args.input).exists():
+        raise CLIError(f"no such file: {args.input}")
+    out = Path(args.out or Path("out") / (Path(args.input).stem + "-refilter"))
+    try:
+        print(refilter(Path(args.input), args.controller, args.particles, out, seed=args.seed))
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    return 0

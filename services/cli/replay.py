@@ -1,0 +1,42 @@
+"""``swarm replay``: republish a recording on its original keys."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import CLIError, add_log_level, positive_float
+
+NAME = "replay"
+HELP = "republish a recording on its original keys"
+DESCRIPTION = (
+    "Republish recorded messages on their original keys with the original timing scaled by --speed. "
+    "Replaying only obs and odom (--key swarm/demo/*/obs --key swarm/demo/*/odom) drives live agents from a recording."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.zenoh_config import add_zenoh_arguments
+
+    p.add_argument("input", metavar="IN.mcap")
+    p.add_argument("--speed", type=positive_float, default=1.0, help="time scale (default 1 = recorded timing)")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="no pacing")
+    p.add_argument("--key", action="append", default=[], metavar="EXPR", help="only keys matching this expression (repeatable)")
+    p.add_argument("--loop", action="store_true", help="start again at the end (until interrupted)")
+    add_log_level(p, "info")
+    add_zenoh_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.zenoh_config import options_from_args
+    from services.record.replay import replay
+
+    setup_logging(args.log_level)
+    if not Path(args.input).exists():
+        raise CLIError(f"no such file: {args.input}")
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess:
+        n, bad = replay(sess, Path(args.input), stop, keys=list(args.key), speed=None if args.as_fast_as_possible else args.speed, loop=args.loop)
+    print(f"replayed {n} messages from {args.input}" + (f"; {bad} records that are not valid messages skipped" if bad else ""))
+    return 0

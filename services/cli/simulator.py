@@ -1,0 +1,57 @@
+"""``swarm simulator``: the simulator service alone, behind the robots' keys."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import add_log_level, add_scenario_arguments, nonneg_float, one_controller, positive_float, resolve_scenario
+
+NAME = "simulator"
+HELP = "run the simulator service: poses, readings and odometry out, twists in"
+DESCRIPTION = (
+    "Simulate a scenario's robots behind their keys. Lockstep (default): tick, wait for every live "
+    "agent's twist, integrate. --realtime: paced by the wall clock, deadman stop on stale commands."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.zenoh_config import add_zenoh_arguments
+    from services.sim.simulator import SimulatorSettings as S
+
+    add_scenario_arguments(p)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--controller", type=one_controller, help="selects the sensing-noise stream of the seed (default: the scenario's first)")
+    p.add_argument("--swarm", default="demo")
+    p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
+    p.add_argument("--speed", type=positive_float, default=S.speed, help=f"real-time factor (default {S.speed:g})")
+    p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")
+    p.add_argument("--tick-timeout", type=positive_float, default=S.tick_timeout, help=f"lockstep: longest wait for the agents' twists [s] (default {S.tick_timeout:g})")
+    p.add_argument("--wait-agents", type=nonneg_float, default=S.wait_agents,
+                   help=f"wait this long for all agents to be up before starting [s]; 0: start at once (default {S.wait_agents:g})")  # fmt: skip
+    add_log_level(p, "info")
+    add_zenoh_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.zenoh_config import options_from_args
+    from services.sim.simulator import Simulator, SimulatorSettings
+
+    setup_logging(args.log_level)
+    scn = resolve_scenario(args)
+    settings = SimulatorSettings(
+        scenario=scn,
+        controller=scn.controllers[0],
+        swarm=args.swarm,
+        clock="realtime" if args.realtime else "lockstep",
+        cmd_timeout=args.cmd_timeout,
+        tick_timeout=args.tick_timeout,
+        wait_agents=args.wait_agents,
+        speed=args.speed,
+    )
+    stop = stop_on_signals()
+    with session(options_from_args(args)) as sess, Simulator(sess, settings) as sim:
+        res = sim.run(stop)
+    print(f"simulated {res.times[-1]:.2f} s in {res.wall_seconds:.1f} s; final RMSE {res.rmse[-1]:.3f} m; {res.stats}")
+    return 0

@@ -1,0 +1,136 @@
+"""MCAP files of a run: JSON messages with JSON Schemas, readable by Foxglove and the ``mcap`` CLI with no plugin.
+
+Channels: one per bus key (topic = the key, e.g. ``swarm/demo/r0/pose``; schema = the message's
+JSON Schema from :mod:`schemas.codec`, named ``swarm.<Type>``), plus ``/tf`` with Foxglove's
+``foxglove.FrameTransforms`` (:mod:`services.record.foxglove`) so the robots appear in Foxglove's 3D panel. ``log_time`` is the
+receive time (Unix ns), ``publish_time`` the message's own stamp ``t`` (ns), ``sequence`` its ``seq``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.decoder import DecoderFactory
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, IndexType, Writer
+
+from schemas.codec import json_schemas
+from schemas.messages import MESSAGE_TYPES
+
+log = logging.getLogger("swarm.record")
+MANIFEST = "run-manifest"
+STATS = "recorder-stats"
+
+
+def schema_name(kind: str) -> str:
+    return f"swarm.{MESSAGE_TYPES[kind].__name__}"
+
+
+def schema_bytes(kind: str) -> bytes:
+    return json.dumps(json_schemas()[kind]).encode()
+
+
+def to_ns(seconds: float) -> int:
+    """Seconds -> non-negative integer nanoseconds (MCAP times are uint64)."""
+    return max(0, int(round(seconds * 1e9)))
+
+
+class JsonDecoderFactory(DecoderFactory):
+    """The mcap package ships no JSON decoder: ``json`` message encoding -> Python objects."""
+
+    def decoder_for(self, message_encoding: str, schema: Schema | None):
+        if message_encoding != "json":
+            return None
+        return lambda data: json.loads(data)
+
+
+@dataclass
+class Record:
+    topic: str
+    schema: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: Any
+
+
+def complete_records(f: BinaryIO) -> Iterator[object]:
+    """Every complete record of a file in file order (chunks opened), up to a truncated tail.
+
+    The one reader of broken files (a recorder killed before it wrote the summary): recovery,
+    ``read_records(recover=True)`` and ``read_metadata(recover=True)`` all go through it.
+    """
+    try:
+        yield from StreamReader(f, skip_magic=False, record_size_limit=None).records
+    except Exception as exc:  # the truncated tail: everything before it has been yielded
+        log.info("stopped at a truncated record (%s)", type(exc).__name__)
+
+
+def read_records(path: str | Path, topics: Iterable[str] | None = None, recover: bool = False) -> Iterator[Record]:
+    """Decoded messages of a file. ``recover``: read records in file order, which tolerates a file whose
+    summary (or tail) is missing, e.g. after a recorder was killed; only complete chunks are returned."""
+    wanted = set(topics) if topics is not None else None
+    with open(path, "rb") as f:
+        if recover:
+            yield from _stream(f, wanted)
+            return
+        reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted) if wanted else None):
+            yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded)
+
+
+def _stream(f: BinaryIO, wanted: set[str] | None) -> Iterator[Record]:
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    for rec in complete_records(f):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Message) and rec.channel_id in channels:
+            channel = channels[rec.channel_id]
+            if wanted is not None and channel.topic not in wanted:
+                continue
+            try:
+                data = json.loads(rec.data)
+            except ValueError:
+                continue
+            schema = schemas.get(channel.schema_id)
+            yield Record(channel.topic, schema.name if schema else "", rec.log_time, rec.publish_time, rec.sequence, data)
+
+
+def read_metadata(path: str | Path, recover: bool = False) -> dict[str, dict[str, str]]:
+    with open(path, "rb") as f:
+        if recover:
+            return {rec.name: dict(rec.metadata) for rec in complete_records(f) if isinstance(rec, Metadata)}
+        reader = make_reader(f)
+        return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+
+
+def recover(broken: Path, fixed: Path) -> tuple[int, int]:
+    """Rewrite every complete record of ``broken`` into a well-formed ``fixed``; (messages, channels)."""
+    n = 0
+    with open(broken, "rb") as src, open(fixed, "wb") as dst:
+        w = Writer(dst, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        w.start(profile="", library="bayesian-rendezvous-swarm (recovered)")
+        schema_map: dict[int, int] = {}
+        channel_map: dict[int, int] = {}
+        for rec in complete_records(src):
+            if isinstance(rec, Schema) and rec.id not in schema_map:
+                schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channel_map:
+                channel_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schema_map.get(rec.schema_id, 0), rec.metadata)
+            elif isinstance(rec, Message) and rec.channel_id in channel_map:
+                w.add_message(channel_map[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+        w.finish()
+    return n, len(channel_map)

@@ -1,0 +1,244 @@
+"""``swarm sim``: the main job. An embedded Zenoh router, the simulator, and one agent *process* per robot.
+
+The agents are fresh interpreters (``python -m services.cli agent ...``), never forks: a forked
+child of a process with an open Zenoh session inherits a dead session. Everything the launcher
+starts (router, session, recorder, agent processes, simulator) is entered on one ``ExitStack``,
+so every exit path stops it, in reverse order.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from agents.core.world import CONVERGED_RMSE, time_below
+from services.config.runtime import free_tcp_port, session
+from services.config.scenario import Scenario, encode_scenario
+from services.config.zenoh_config import ZenohOptions
+from services.sim.simulator import SimResult, Simulator, SimulatorSettings
+
+log = logging.getLogger("swarm.sim")
+
+
+@dataclass
+class LaunchSettings:
+    scenario: Scenario
+    controller: str = "bayesian"
+    clock: str = "lockstep"
+    swarm: str = "demo"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    agent_mode: str = "peer"
+    out: Path = Path("out/sim")
+    tick_timeout: float = SimulatorSettings.tick_timeout
+    wait_agents: float = SimulatorSettings.wait_agents
+    log_level: str = "warning"
+    status_every: float = 10.0
+    record: Path | None = None
+    agent_extra: list[str] = field(default_factory=list)
+
+
+@dataclass
+class LaunchResult(SimResult):
+    """The simulator's result, and the recorder's report when the run was recorded."""
+
+    recording: str | None = None
+
+
+def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "services.cli", "agent",
+        "--robot", robot,
+        "--scenario", str(scenario_file),
+        "--controller", s.controller,
+        "--clock", s.clock,
+        "--swarm", s.swarm,
+        "--mode", s.agent_mode,
+        "--connect", endpoint,
+        "--log-level", s.log_level,
+        "--status-every", str(s.status_every),
+        *s.agent_extra,
+    ]  # fmt: skip
+
+
+class AgentProcesses:
+    """The agent processes of a run; a context manager that terminates every one of them on exit."""
+
+    def __init__(self, commands: dict[str, list[str]], output=None) -> None:
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self.procs: list[subprocess.Popen] = []
+        for robot, cmd in commands.items():
+            out: IO | None = output(robot) if output else None
+            self.procs.append(subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out))
+
+    def __enter__(self) -> "AgentProcesses":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.terminate()
+
+    def watch(self, stop: threading.Event) -> None:
+        """Report, from a thread, an agent that dies on its own (the simulator carries on without it)."""
+        threading.Thread(target=self._watch, args=(stop,), name="agent-watch", daemon=True).start()
+
+    def _watch(self, stop: threading.Event) -> None:
+        reported: set[int] = set()
+        while not stop.is_set() and len(reported) < len(self.procs):
+            for p in self.procs:
+                rc = p.poll()
+                if rc is not None and p.pid not in reported:
+                    reported.add(p.pid)
+                    if rc != 0:
+                        log.warning("agent process %d exited with status %d", p.pid, rc)
+            stop.wait(0.2)
+
+    def terminate(self, grace: float = 5.0, own_exit: float = 3.0) -> None:
+        procs = self.procs
+        # after a lockstep run the agents leave on the stop tick: give them a moment, so a SIGTERM
+        # does not land in an interpreter that is already shutting down (and has its default handlers back)
+        deadline = time.monotonic() + own_exit
+        while time.monotonic() < deadline and any(p.poll() is None for p in procs):
+            time.sleep(0.05)
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+class RecorderThread:
+    """``swarm sim --record``: the recorder on the launcher's session, in a thread; stopped and joined on exit."""
+
+    def __init__(self, s: LaunchSettings, sess) -> None:
+        from services.record.recorder import Recorder, RecorderSettings
+
+        assert s.record is not None
+        self.recorder = Recorder(sess, RecorderSettings(out=s.record, swarm=s.swarm, manifest=run_manifest(s)))
+        self.stop = threading.Event()
+        self.sink = None
+        self.thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+
+    def _run(self) -> None:
+        self.sink = self.recorder.run(self.stop)
+
+    def __enter__(self) -> "RecorderThread":
+        self.thread.start()
+        self.recorder.ready.wait(10)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join()
+
+    def finish(self) -> str:
+        """Stop, and the recorder's report (files, messages per channel, sequence gaps, rejections)."""
+        from services.record.recorder import format_stats
+
+        self.__exit__()
+        if self.sink is None:
+            return f"recording {self.recorder.s.out} failed: see the log"
+        return format_stats(self.sink, self.recorder.rejections)
+
+
+def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=None, agent_output=None) -> LaunchResult:
+    """Run the whole swarm; returns the simulator's result. Agents are terminated at the end.
+
+    progress(step, t, poses): after each step. on_agents(procs): once the agent processes are started.
+    agent_output(robot) -> file object for that agent's stderr and stdout (default: inherited).
+    """
+    s.out.mkdir(parents=True, exist_ok=True)
+    scenario_file = s.out / "scenario.toml"
+    scenario_file.write_text(encode_scenario(s.scenario))
+    with ExitStack() as stack:
+        if s.connect:
+            endpoint = s.connect[0]
+            sim_opts = ZenohOptions(mode="peer", connect=tuple(s.connect))
+        else:
+            listen = list(s.listen) or [f"tcp/127.0.0.1:{free_tcp_port()}"]
+            endpoint = listen[0]
+            stack.enter_context(session(ZenohOptions(mode="router", listen=tuple(listen))))
+            sim_opts = ZenohOptions(mode="peer", connect=(endpoint,))
+        sess = stack.enter_context(session(sim_opts))
+        recorder = stack.enter_context(RecorderThread(s, sess)) if s.record is not None else None
+        commands = {robot: agent_command(s, robot, endpoint, scenario_file) for robot in s.scenario.robot_names()}
+        agents = stack.enter_context(AgentProcesses(commands, agent_output))
+        if on_agents is not None:
+            on_agents(agents.procs)
+        sim_settings = SimulatorSettings(
+            scenario=s.scenario, controller=s.controller, swarm=s.swarm, clock=s.clock, tick_timeout=s.tick_timeout, wait_agents=s.wait_agents
+        )
+        sim = stack.enter_context(Simulator(sess, sim_settings))
+        agents.watch(stop)
+        result = sim.run(stop, on_step=progress)
+        agents.terminate()  # before the recorder stops: the agents' last zero twists are still recorded
+        recording = recorder.finish() if recorder is not None else None
+    return LaunchResult(**vars(result), recording=recording)
+
+
+def run_manifest(s: LaunchSettings) -> dict[str, str]:
+    """What a recording needs to say about its run."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from schemas.keys import Keys
+
+    try:
+        ver = version("bayesian-rendezvous-swarm")
+    except PackageNotFoundError:
+        ver = "unknown"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    keys = Keys(s.swarm)
+    return {
+        "project_version": ver,
+        "git_commit": commit or "unavailable",
+        "scenario_toml": encode_scenario(s.scenario),
+        "seed": str(s.scenario.seed),
+        "noise": repr(s.scenario.noise_model().covariance),
+        "controllers": s.controller,
+        "clock": s.clock,
+        "robots": ",".join(s.scenario.robot_names()),
+        "key_map": "; ".join(f"{k}={keys.robot('ROBOT', k) if k != 'clock' else keys.clock()}" for k in ("pose", "obs", "odom", "cmd_vel", "belief", "clock")),
+    }
+
+
+def report(s: LaunchSettings, res: LaunchResult) -> str:
+    """Write ``rmse.csv``, ``rmse.png`` and ``trajectories.png`` into ``s.out``; the run's summary as text."""
+    from services.offline.plots import plot_rmse, plot_trajectories
+    from services.offline.results import write_rmse_csv
+
+    out, c, scn = s.out, s.controller, s.scenario
+    rmse = res.rmse
+    write_rmse_csv(out / "rmse.csv", res.times, {c: rmse[None]})
+    plot_trajectories({c: res.poses}, out / "trajectories.png", scn.world.arena, title=f"swarm sim: {c}, seed {scn.seed}")
+    plot_rmse(res.times, {c: rmse[None]}, out / "rmse.png", title=f"swarm sim: {c}")
+    conv = time_below(rmse, res.times)
+    st = res.stats
+    lines = [
+        f"simulated {res.times[-1]:.1f} s in {res.wall_seconds:.1f} s wall; RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; "
+        f"below {CONVERGED_RMSE:g} m " + ("never" if not np.isfinite(conv) else f"at {conv:.1f} s"),
+        f"twists {st['twists']}, missing {st['missing_twists']}, stale {st['stale_twists']}, deadman stops {st['deadman_stops']}; "
+        f"rejected payloads {res.rejections or 0}; agents dropped {res.dropped_agents or 'none'}",
+        f"wrote {out / 'rmse.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}, {out / 'scenario.toml'}",
+    ]
+    if res.recording is not None:
+        lines.append(res.recording)
+    return "\n".join(lines)
