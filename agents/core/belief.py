@@ -15,7 +15,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-
 @dataclass
 class Observations:
     """Range-and-bearing readings arriving in one step, as a flat list of M events.

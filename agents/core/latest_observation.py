@@ -13,8 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations, polar_jacobian_cov
-from .geometry import odom_to_relative, relative_to_odom
 from .estimator import Estimator
+from .geometry import odom_to_relative, relative_to_odom
 from .range_bearing import RangeBearingNoise
 
 
@@ -67,7 +67,12 @@ class _Latest(Estimator):
 
 
 class BasicEstimator(_Latest):
-    """Latest raw observation (Eq. 10). ``max_obs_age`` [s] is Remark 2's stop-and-go (default 2 s)."""
+    """Latest raw observation (Eq. 10). ``max_obs_age`` [s] is Remark 2's stop-and-go (default 2 s).
+
+    Under Fig. 6's strictly periodic 0.5 Hz schedule a reading is never older than 2 s when the next
+    one arrives, so stop-and-go never fires there (a Basic run without it gives the same numbers);
+    it matters when readings are rarer than the threshold, as in Fig. 4 (one every 10 s).
+    """
 
     name = "basic"
 

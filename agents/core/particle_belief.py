@@ -12,6 +12,11 @@ Each neighbour's relative position is a cloud of P particles (512 in the paper) 
   ``(e, a) ~ N(z, Sigma_z)``, placed at the robot's pose of that moment.
 - Resampling (not stated): systematic, when the effective sample size falls below
   ``resample_threshold * P``, with the injected generator (see :mod:`agents.core.resampling`).
+- Restart (not stated): when every weight of a cloud underflows to zero where a reading is likely
+  (the cloud has lost its neighbour), that neighbour's cloud is initialised again from the reading.
+- Own motion: the change of the robot's *measured* odometry, i.e. the executed (speed-limited)
+  twist; the paper's Eq. 11 writes the commanded twist. On a real robot the encoders are what is
+  known; in simulation the two differ only while the Khepera III limit clips a command.
 
 Particles are float32: at arena scale (metres) that is sub-micrometre resolution, and it halves
 the memory traffic of the per-step pass, which dominates the cost of a thousand-run batch.
@@ -25,8 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations
-from .geometry import odom_to_relative, relative_to_odom, rotate_to_local
 from .estimator import Estimator
+from .geometry import odom_to_relative, relative_to_odom, rotate_to_local
 from .range_bearing import RangeBearingNoise
 from .resampling import SCHEMES, effective_sample_size
 
@@ -158,7 +163,7 @@ class ParticleBelief(Estimator):
         e = np.sqrt(px * px + py * py)
         w = state.w[a, k] * self.noise.relative_likelihood(z[:, None, :], e, np.arctan2(py, px))
         total = w.sum(axis=1, keepdims=True)
-        # the likelihood is scaled so the best particle scores 1, so the total vanishes only when the weights
+        # the likelihood is scaled so the best particle scores at least 1, so the total vanishes only when the weights
         # themselves have underflowed to zero where the reading is likely: restart this neighbour's cloud from
         # the reading rather than divide by zero. (A reading far outside a healthy cloud does not land here:
         # as in any bootstrap particle filter, the weight collapses onto the nearest particles.)

@@ -136,9 +136,12 @@ class RangeBearingNoise:
         return np.logaddexp(direct, folded)
 
     def relative_likelihood(self, z: NDArray, e: NDArray, alpha: NDArray) -> NDArray:
-        """``pdf_z`` of :meth:`log_likelihood`, divided by its maximum over the last axis: (M, P) -> (M, P).
+        """``pdf_z`` of :meth:`log_likelihood` up to a factor per row: (M, P) -> (M, P).
 
-        What a weight update needs, without a log/exp round trip and safe from underflow. Keeps the
+        Each row is scaled so that the larger of its two branches (direct and folded) peaks at 1 over
+        the particles; their sum, the folded likelihood, is therefore in (0, 2] at the best particle
+        (2 where both branches are equally likely, a neighbour at the robot's position). What a weight
+        update needs, without a log/exp round trip and safe from underflow. Keeps the
         dtype of ``e`` (float32 particles stay float32). The folded branch differs from the direct one
         by ``t = -2 z_e (a e - b d_alpha)`` (``[[a, b], [b, d]] = Sigma^-1``); where ``t < -40`` for every
         particle its contribution is below 1e-17 of the direct one and it is skipped.

@@ -9,7 +9,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
-
 from services.record.mcap_io import MANIFEST, read_metadata, read_records
 
 

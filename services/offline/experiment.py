@@ -28,7 +28,6 @@ from agents.core.agent_step import CONTROLLERS, AgentCore
 from agents.core.belief import Observations
 from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
 from agents.core.world import CONVERGED_RMSE, World, pairwise_rmse, time_below
-
 from services.config.scenario import Scenario
 
 DEFAULT_BLOCK_RUNS = 25

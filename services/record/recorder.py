@@ -24,7 +24,6 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
-
 from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
 from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, to_ns
 

@@ -11,7 +11,6 @@ import zenoh
 
 from schemas.codec import CODECS
 from schemas.messages import MESSAGE_TYPES
-
 from services.record.mcap_io import read_records
 
 

@@ -32,7 +32,6 @@ from agents.core.world import World, pairwise_rmse
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
-
 from services.config.scenario import Scenario
 
 log = logging.getLogger("swarm.simulator")
