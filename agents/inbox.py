@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from schemas.messages import Odometry, RangeBearing, Tick
 
-COUNTERS = ("skipped_ticks", "late_ticks", "dropped_inputs", "duplicate_inputs")
+COUNTERS = ("skipped_ticks", "late_ticks", "repeated_ticks", "dropped_inputs", "duplicate_inputs")
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,8 @@ def _key(m: Odometry | RangeBearing) -> tuple[str, float]:
 
 class LockstepInbox:
     """stats: ``skipped_ticks`` (never answered), ``late_ticks`` (times more than one tick was waiting),
-    ``dropped_inputs`` (inputs of ticks already passed), ``duplicate_inputs`` (a second message for one tick: the newer kept)."""
+    ``repeated_ticks`` (a tick already queued, answered or skipped: not served again), ``dropped_inputs``
+    (inputs of ticks already passed), ``duplicate_inputs`` (a second message for one tick: the newer kept)."""
 
     def __init__(self, stats: dict[str, int] | None = None) -> None:
         self.ticks: list[Tick] = []
@@ -66,8 +67,9 @@ class LockstepInbox:
         self._put(self.obs, m)
 
     def add_tick(self, tick: Tick) -> None:
-        if self._served is not None and tick.step <= self._served.step:
-            self.stats["skipped_ticks"] += 1  # a repeated or out-of-order tick: its step was answered or skipped
+        passed = self._served is not None and tick.step <= self._served.step
+        if passed or any(tk.step == tick.step for tk in self.ticks):
+            self.stats["repeated_ticks"] += 1  # a re-delivered or out-of-order tick: its step is queued, answered or skipped
             return
         self.ticks.append(tick)
         self.ticks.sort(key=lambda tk: tk.step)
@@ -87,25 +89,23 @@ class LockstepInbox:
         return bool(self.ticks)
 
     def ready(self) -> list[ReadyTick]:
-        """The ticks that can be answered now, oldest first (each returned once)."""
-        complete = [j for j, tk in enumerate(self.ticks) if None not in self._inputs(tk)]
-        if not complete:
-            return []
-        if complete[0] > 0:
-            self.stats["skipped_ticks"] += complete[0]
-            del self.ticks[: complete[0]]
-        if len(self.ticks) > 1:
-            self.stats["late_ticks"] += 1
+        """The ticks that can be answered now, oldest first (each returned once); older ticks still
+        without inputs when a newer one is complete are skipped."""
         out: list[ReadyTick] = []
-        while self.ticks:
-            k_odom, k_obs = self._inputs(self.ticks[0])
-            if k_odom is None or k_obs is None:
-                break
+        while True:
+            found = next(((j, keys) for j, tk in enumerate(self.ticks) if None not in (keys := self._inputs(tk))), None)
+            if found is None:
+                return out
+            j, (k_odom, k_obs) = found
+            if j > 0:
+                self.stats["skipped_ticks"] += j
+                del self.ticks[:j]
+            if not out and len(self.ticks) > 1:
+                self.stats["late_ticks"] += 1
             tick = self.ticks.pop(0)
-            out.append(ReadyTick(tick, self.odom.pop(k_odom), self.obs.pop(k_obs)))
+            out.append(ReadyTick(tick, self.odom.pop(k_odom), self.obs.pop(k_obs)))  # type: ignore[arg-type]
             self._served = tick
             self._forget_passed()
-        return out
 
     def _forget_passed(self) -> None:
         for table in (self.odom, self.obs):

@@ -189,7 +189,7 @@ def test_repeated_or_old_tick_is_not_served_again_and_is_counted() -> None:
         inbox.add_obs(r)
         inbox.add_tick(tick(s))
     assert [g.tick.step for g in inbox.ready()] == [1, 2]
-    before = inbox.stats["skipped_ticks"]
+    before = inbox.stats["repeated_ticks"]
     # a repeat of the last tick and an older one, even with fresh inputs for them
     for s in (2, 1):
         o, r = inputs(s)
@@ -198,7 +198,8 @@ def test_repeated_or_old_tick_is_not_served_again_and_is_counted() -> None:
         inbox.add_tick(tick(s))
     assert inbox.ready() == []
     assert not inbox.waiting
-    assert inbox.stats["skipped_ticks"] == before + 2
+    assert inbox.stats["repeated_ticks"] == before + 2
+    assert inbox.stats["skipped_ticks"] == 0
 
 
 def test_tick_delivered_twice_before_it_is_served_is_served_once_and_leaves_nothing_waiting() -> None:
@@ -217,6 +218,7 @@ def test_tick_delivered_twice_before_it_is_served_is_served_once_and_leaves_noth
     inbox.add_tick(tick(6))
     assert [g.tick.step for g in inbox.ready()] == [6]
     assert inbox.stats["skipped_ticks"] == 0  # every step was answered
+    assert inbox.stats["repeated_ticks"] == 1
 
 
 # ---------------------------------------------------------------- matching: tick field vs time stamp
