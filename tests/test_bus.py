@@ -66,20 +66,25 @@ def test_malformed_payloads_are_counted_and_the_swarm_still_converges(tmp_path: 
             return
         if "s" not in garbage_session:
             garbage_session["s"] = zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,))))
-        s = garbage_session["s"]
+        session = garbage_session["s"]
+
+        def put(key: str, payload: bytes) -> None:
+            # the counts below are exact: the garbage must not be dropped under congestion (reliable is zenoh's default)
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
         sent["rounds"] += 1
         rng = np.random.default_rng(k)
         enc = msgspec.msgpack.encode
         for r in names:
             for kind in ("obs", "odom", "cmd_vel"):
                 key = f"swarm/demo/{r}/{kind}"
-                s.put(key, rng.bytes(17))  # random bytes
-                s.put(key, enc({"robot": r, "t": "soon", "seq": 1}))  # wrong types
-                s.put(key, enc({"robot": r, "t": float("nan"), "seq": 1, "u": 0.0, "omega": 0.0, "x": 0.0, "y": 0.0, "theta": 0.0}))
+                put(key, rng.bytes(17))  # random bytes
+                put(key, enc({"robot": r, "t": "soon", "seq": 1}))  # wrong types
+                put(key, enc({"robot": r, "t": float("nan"), "seq": 1, "u": 0.0, "omega": 0.0, "x": 0.0, "y": 0.0, "theta": 0.0}))
                 other = names[(names.index(r) + 1) % len(names)]
-                s.put(key, enc({"robot": other, "t": 1.0, "seq": 1, "u": 0.1, "omega": 0.0, "x": 0.0, "y": 0.0, "theta": 0.0}))
+                put(key, enc({"robot": other, "t": 1.0, "seq": 1, "u": 0.1, "omega": 0.0, "x": 0.0, "y": 0.0, "theta": 0.0}))
                 sent["n"] += 4
-            s.put(f"swarm/demo/{r}/obs", enc({"robot": r, "t": 1.0, "seq": 2, "readings": [{"neighbor": "r1", "t": 1.0, "range": -2.0, "bearing": 0.0}]}))
+            put(f"swarm/demo/{r}/obs", enc({"robot": r, "t": 1.0, "seq": 2, "readings": [{"neighbor": "r1", "t": 1.0, "range": -2.0, "bearing": 0.0}]}))
             sent["n"] += 1
 
     port = _free_port()

@@ -30,6 +30,35 @@ from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
 
+TF_TOPIC = "/tf"
+
+
+def wait_until_matched(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
+    """Block until a subscriber matching ``pub`` is known to its session: from then on, what it publishes is routed there."""
+    matched = threading.Event()
+    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        assert matched.wait(timeout), f"no subscriber matched {pub.key_expr} within {timeout:g} s"
+    finally:
+        listener.undeclare()
+
+
+def wait_for_count(what: str, count, target: int, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
+    """Poll ``count()`` until it reaches ``target``; fail naming ``what`` and the last count after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while (value := count()) < target:
+        if time.monotonic() > deadline:
+            pytest.fail(f"{what}: {value} of {target} after {timeout:g} s")
+        time.sleep(0.01)
+
+
+def recorded_bus_messages(rec: Recorder) -> int:
+    """Bus messages the recorder has written so far (all files of a split recording, not Foxglove's /tf)."""
+    sink = rec.sink
+    if sink is None:
+        return 0
+    return sum(st.messages for topic, st in dict(sink.total).items() if topic != TF_TOPIC)
+
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory):
@@ -115,11 +144,12 @@ def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path
         box = {}
         th = threading.Thread(target=lambda: box.setdefault("sink", rec.run(stop, drain_seconds=1.0)))
         th.start()
-        rec.ready.wait(5)
-        time.sleep(0.5)
+        assert rec.ready.wait(10), "the recorder never declared its subscribers"
+        with pub_s.declare_publisher("swarm/demo/r0/pose") as probe:  # the recorder's swarm/demo/** reaches pub_s
+            wait_until_matched(probe)
         n, bad = replay(pub_s, out / "run.mcap", threading.Event(), speed=None)
         assert bad == 0
-        time.sleep(0.5)
+        wait_for_count("replayed messages in the recorder", lambda: recorded_bus_messages(rec), n, timeout=30)
         stop.set()
         th.join()
     original = Counter((r.topic, json.dumps(r.data, sort_keys=True)) for r in read_records(out / "run.mcap") if r.topic != "/tf")
@@ -128,38 +158,32 @@ def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path
     assert again == original
 
 
-def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    broken = tmp_path / "broken.mcap"
-    try:
-        assert "listening" in router.stdout.readline()  # type: ignore[union-attr]
-        rec = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "record", str(broken), "--connect", endpoint, "--mode", "client"],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-        )  # fmt: skip
-        assert "recording" in rec.stdout.readline()  # type: ignore[union-attr]
-        c = make_config(ZenohOptions(mode="client", connect=(endpoint,)))
-        from schemas.codec import encode
-        from schemas.messages import Pose
+def test_recorder_killed_with_sigkill_is_recovered(tmp_path: Path, procs) -> None:
+    from schemas.codec import encode
+    from schemas.messages import Pose
 
-        sent_at: list[float] = []
-        with zenoh.open(c) as s:
-            time.sleep(0.5)
-            pub = s.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
-            t_end = time.monotonic() + 3.5
-            seq = 0
-            while time.monotonic() < t_end:
-                pub.put(encode(Pose(robot="r0", t=seq * 0.01, seq=seq, x=float(seq), y=0.0, theta=0.0)))
-                sent_at.append(time.monotonic())
-                seq += 1
-                time.sleep(0.002)
-            kill_at = time.monotonic()
-            rec.send_signal(signal.SIGKILL)
-            rec.wait(timeout=10)
-    finally:
-        router.send_signal(signal.SIGINT)
-        router.wait(timeout=20)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = procs.start([sys.executable, "-m", "services.cli", "router", "--listen", endpoint])
+    router.wait_for_line("listening")
+    broken = tmp_path / "broken.mcap"
+    rec = procs.start([sys.executable, "-m", "services.cli", "record", str(broken), "--connect", endpoint, "--mode", "client"])
+    rec.wait_for_line("recording")
+    sent_at: list[float] = []
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s:
+        pub = s.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until_matched(pub)  # the recorder's subscriber: "recording" is printed before it is declared
+        t_end = time.monotonic() + 3.5
+        seq = 0
+        while time.monotonic() < t_end:
+            pub.put(encode(Pose(robot="r0", t=seq * 0.01, seq=seq, x=float(seq), y=0.0, theta=0.0)))
+            sent_at.append(time.monotonic())
+            seq += 1
+            time.sleep(0.002)  # pacing: the messages span several chunk periods
+        kill_at = time.monotonic()
+        rec.send_signal(signal.SIGKILL)
+        assert rec.wait(timeout=10) == -signal.SIGKILL
+    router.send_signal(signal.SIGINT)
+    assert router.wait(timeout=20) == 0, router.output()
     with pytest.raises(Exception):
         with open(broken, "rb") as f:  # the seeking reader needs the summary a killed writer never wrote
             list(make_reader(f).iter_messages())
@@ -249,16 +273,16 @@ def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
         box: dict = {}
         th = threading.Thread(target=lambda: box.setdefault("sink", rec.run(stop)))
         th.start()
-        rec.ready.wait(5)
-        time.sleep(0.3)
+        assert rec.ready.wait(10), "the recorder never declared its subscribers"
         pub = ps.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until_matched(pub)
         n = 0
         t_end = time.monotonic() + 1.8
         while time.monotonic() < t_end:
             pub.put(encode(Pose(robot="r0", t=n * 0.01, seq=n, x=0.0, y=0.0, theta=0.0)))
             n += 1
-            time.sleep(0.005)
-        time.sleep(0.3)
+            time.sleep(0.005)  # pacing: the messages span several split periods
+        wait_for_count("published messages in the recorder", lambda: recorded_bus_messages(rec), n)
         stop.set()
         th.join()
     files = box["sink"].files

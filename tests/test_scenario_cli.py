@@ -1,8 +1,6 @@
 """Scenario files and the command line: clear errors naming the key, files written, exit codes."""
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -70,12 +68,16 @@ def test_cli_errors_are_one_line_and_nonzero(tmp_path: Path, capsys: pytest.Capt
     assert exc.value.code == 2
 
 
-def test_help_explains_every_command() -> None:
-    for args in ([], ["experiment"], ["check-condition"]):
-        r = subprocess.run([sys.executable, "-m", "services.cli", *args, "--help"], capture_output=True, text=True)
-        assert r.returncode == 0 and "usage: swarm" in r.stdout
-    r = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "--help"], capture_output=True, text=True)
-    assert "--scenario" in r.stdout and "--trajectories" in r.stdout and "fig6b" in r.stdout
+def test_experiment_help_names_the_profiles_and_scenario_flags(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    # every command's --help (exit status, usage line, flags) is checked in test_runtime_cli.py
+    monkeypatch.setenv("COLUMNS", "400")
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: swarm experiment ")
+    assert "--scenario" in text and "--trajectories" in text and "--dump-scenario" in text
+    assert all(name in text for name in PROFILES), "every built-in profile is named"
 
 
 def test_dump_scenario_is_loadable(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
         rec = Recorder(sess, settings)
-        print(f"recording {', '.join(args.key) or keys.all()} into {args.out} (Ctrl-C to stop)", flush=True)
-        sink = rec.run(stop)
+        announce = f"recording {', '.join(args.key) or keys.all()} into {args.out} (Ctrl-C to stop)"
+        sink = rec.run(stop, on_ready=lambda: print(announce, flush=True))
     print(format_stats(sink, rec.rejections))
     return 0

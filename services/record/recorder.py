@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,11 +146,15 @@ class Recorder:
             return
         self.q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-    def run(self, stop: threading.Event, drain_seconds: float = 0.3) -> McapSink:
+    def run(self, stop: threading.Event, drain_seconds: float = 0.3, on_ready: Callable[[], None] | None = None) -> McapSink:
+        """Record until ``stop`` is set; ``on_ready()`` once the subscribers are declared (what is published from
+        then on is recorded). Returns the sink, closed."""
         exprs = self.s.keys or [self.keys.all()]
         subs = [self.session.declare_subscriber(e, self._on_sample) for e in exprs]
         self.sink = sink = McapSink(self.s)
         self.ready.set()
+        if on_ready is not None:
+            on_ready()
         try:
             while not stop.is_set():
                 self._drain(sink, timeout=0.05)

@@ -195,6 +195,7 @@ class Simulator:
         poses[0] = self.world.pose[0]
         t_start = time.monotonic()
         done = 0
+        log.info("simulator up: %d robots, %s, %d steps of %g s", len(self.names), self.s.clock, steps, self.world.cfg.dt)
         try:
             if self.s.wait_agents > 0:
                 self._wait_for_agents(stop)

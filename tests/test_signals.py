@@ -1,0 +1,96 @@
+"""Every long-running command ends cleanly on SIGINT, every time.
+
+Zenoh's threads do not block signals, so the kernel may hand SIGINT to one of them; CPython runs the
+Python handler only when the main thread executes bytecode again. A main thread parked in an untimed
+wait would then never see it. Each command is started, waited for until it is up, interrupted, and
+must exit with status 0 within EXIT_WITHIN seconds, REPEATS times in a row (a rare hang shows up).
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from services.config.runtime import free_tcp_port
+from services.config.zenoh_config import ZenohOptions, make_config
+
+SWARM = [sys.executable, "-m", "services.cli"]
+REPEATS = 20
+EXIT_WITHIN = 2.0  # [s]
+UP_WITHIN = 30.0  # [s] a fresh interpreter imports numpy and zenoh: slow on a loaded machine
+
+
+def interrupt(p, what: str, i: int) -> None:  # type: ignore[no-untyped-def]
+    p.send_signal(signal.SIGINT)
+    try:
+        rc = p.wait(timeout=EXIT_WITHIN)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{what}, start {i + 1} of {REPEATS}: still running {EXIT_WITHIN:g} s after SIGINT\n{p.output()}")
+    # 130 would mean the interrupt reached main() as KeyboardInterrupt instead of the command's stop event
+    assert rc == 0, f"{what}, start {i + 1} of {REPEATS}: exit status {rc} after SIGINT\n{p.output()}"
+
+
+@pytest.fixture(scope="module")
+def router(module_procs) -> str:  # type: ignore[no-untyped-def]
+    """One router for every client below; its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    p = module_procs.start([*SWARM, "router", "--listen", endpoint])
+    p.wait_for_line("listening", timeout=UP_WITHIN)
+    yield endpoint
+    assert p.poll() is None, f"the shared router died during the tests\n{p.output()}"
+
+
+def test_router_stops_on_sigint(procs) -> None:  # type: ignore[no-untyped-def]
+    for i in range(REPEATS):
+        p = procs.start([*SWARM, "router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"])
+        p.wait_for_line("listening", timeout=UP_WITHIN)
+        interrupt(p, "router", i)
+
+
+def test_agent_stops_on_sigint(router: str, procs) -> None:  # type: ignore[no-untyped-def]
+    for i in range(REPEATS):
+        p = procs.start([*SWARM, "agent", "--robot", "r0", "--connect", router])
+        p.wait_for_line("agent up", stream="stderr", timeout=UP_WITHIN)
+        interrupt(p, "agent", i)
+        p.wait_for_line("final periods", stream="stderr", timeout=5)  # it went through its own shutdown
+
+
+def test_record_stops_on_sigint_and_finishes_its_file(router: str, procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    for i in range(REPEATS):
+        out = tmp_path / f"r{i}.mcap"
+        p = procs.start([*SWARM, "record", str(out), "--connect", router, "--mode", "client"])
+        p.wait_for_line("recording", timeout=UP_WITHIN)
+        interrupt(p, "record", i)
+        with open(out, "rb") as f:  # a file the seeking reader opens: summary and footer written
+            assert make_reader(f).get_summary() is not None, f"record, start {i + 1}: no summary in {out}"
+
+
+def test_simulator_stops_on_sigint(router: str, procs) -> None:  # type: ignore[no-untyped-def]
+    # real time, so that the 600 s run is still going when the signal comes (lockstep without agents
+    # would finish in about a second); the simulator is up once its liveliness token is seen
+    events: queue.Queue[zenoh.SampleKind] = queue.Queue()
+    token = "swarm/demo/world/alive/simulator"
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(router,)))) as s, s.liveliness().declare_subscriber(
+        token, lambda sample: events.put(sample.kind)
+    ):
+        for i in range(REPEATS):
+            p = procs.start([*SWARM, "simulator", "--connect", router, "--realtime", "--wait-agents", "0", "--duration", "600"])
+            try:
+                kind = events.get(timeout=UP_WITHIN)
+            except queue.Empty:
+                pytest.fail(f"simulator, start {i + 1}: no liveliness token within {UP_WITHIN:g} s (exit {p.poll()})\n{p.output()}")
+            assert kind == zenoh.SampleKind.PUT, kind
+            interrupt(p, "simulator", i)
+            p.wait_for_line("simulated", timeout=5)  # its summary line: run() returned, not killed
+            try:
+                kind = events.get(timeout=10)
+            except queue.Empty:
+                pytest.fail(f"simulator, start {i + 1}: its token outlived the process")
+            assert kind == zenoh.SampleKind.DELETE, kind
