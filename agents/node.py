@@ -3,13 +3,17 @@
 Subscribes to ``obs``, ``odom`` (its own robot) and, in lockstep, the swarm ``clock``; publishes
 ``cmd_vel`` and ``belief``; declares the liveliness token ``swarm/<swarm>/<robot>/alive/agent``.
 
-Hand-off: Zenoh callbacks only append the raw sample to a bounded deque of its kind (callbacks
-must never block); this process's own loop decodes, filters and publishes. The loop wakes once
-per step: on the wall-clock period in real time, and on the tick in lockstep, whose odometry and
-readings were published before it and are normally already there. Only while a tick waits for
-inputs that have not arrived does a reading or odometry sample wake the loop too, so nothing is
-polled. A deque that overflows drops its oldest sample, which shows up as a gap in the
-publisher's sequence numbers and is counted. Two clocks:
+Hand-off (measured, ``bench/bus.py`` lockstep rate beside the alternative in the same run):
+readings and odometry land in Zenoh ring channels, stored without Python, that this process's
+own loop drains once per step; a ring never blocks the session, and what it overwrites shows up
+as a gap in the publisher's sequence numbers, which is counted. The clock comes through a
+callback that only puts the raw sample on a queue, so the loop sleeps until the tick (one
+wake-up per tick: the tick's odometry and readings were published before it and are normally
+already in their rings). Only while a tick waits for inputs that have not arrived does the loop
+look at the rings again every ``INPUT_POLL`` seconds. Waking the loop from Python callbacks on
+readings and odometry too (no polling at all) measured 13 % fewer lockstep steps per second with
+4 agents: each such callback takes the interpreter lock from Zenoh's thread while the filter runs.
+Decoding, filtering and publishing happen in the loop. Two clocks:
 
 - ``realtime``: a control step every ``period`` seconds of wall time on the latest odometry and
   the readings received since the last step; stale readings stop the robot (stop-and-go, per the
@@ -23,9 +27,9 @@ SIGINT/SIGTERM: publish a zero twist, close the session, exit 0.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
-from collections import deque
 from contextlib import ExitStack
 from typing import Any
 
@@ -41,38 +45,10 @@ from schemas.keys import Keys
 from schemas.messages import Belief, NeighborBelief, Odometry, Reading, Twist
 
 log = logging.getLogger("swarm.agent")
-CHANNEL_CAPACITY = 4096  # samples of one kind waiting for the loop; past it the oldest goes (a counted seq gap)
-IDLE_WAIT = 0.1  # [s] the longest the loop sleeps without a wake-up, so a stop is seen promptly
-
-
-class _Mailbox:
-    """Raw samples per kind, appended by Zenoh's threads, drained by the agent's loop."""
-
-    def __init__(self, kinds: tuple[str, ...]) -> None:
-        self.items: dict[str, deque[tuple[str, bytes]]] = {k: deque(maxlen=CHANNEL_CAPACITY) for k in kinds}
-        self.wake = threading.Event()
-        self.wake_on_any = False  # set by the loop while a tick waits for its inputs
-
-    def callback(self, kind: str, wakes: bool):
-        box = self.items[kind]
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            box.append((str(sample.key_expr), sample.payload.to_bytes()))
-            if wakes or self.wake_on_any:
-                self.wake.set()
-
-        return on_sample
-
-    def wait(self, timeout: float) -> None:
-        self.wake.wait(timeout)
-        self.wake.clear()
-
-    def drain(self, kind: str) -> list[tuple[str, bytes]]:
-        box = self.items[kind]
-        out = []
-        while box:
-            out.append(box.popleft())
-        return out
+CHANNEL_CAPACITY = 4096  # samples of one kind waiting in a ring; past it the oldest goes (a counted seq gap)
+CLOCK_LIMIT = 100_000  # ticks waiting for the loop; past it they are counted (clock_overflow) and dropped
+IDLE_WAIT = 0.1  # [s] the longest the loop sleeps without a tick, so a stop is seen promptly
+INPUT_POLL = 0.0005  # [s] how often the rings are looked at again while a tick waits for its inputs
 
 
 class AgentNode:
@@ -85,7 +61,7 @@ class AgentNode:
         self.robot = s.robot
         self.rejections = Rejections()
         self.stats = s.stats
-        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "readings_without_odom"):
+        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "readings_without_odom", "clock_overflow"):
             self.stats.setdefault(k, 0)
         obs_key = self.keys.obs(self.robot)
         self.neighbors = Neighbors(
@@ -110,9 +86,22 @@ class AgentNode:
             self._last_seq[kind] = msg.seq
         return msg
 
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        # a Zenoh callback: never blocks, only hands the raw sample over
+        if self.clock_queue.qsize() >= CLOCK_LIMIT:
+            self.stats["clock_overflow"] += 1
+            return
+        self.clock_queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+
     def _drain(self, kind: str) -> list[Any]:
-        """Decoded messages of one kind waiting in the mailbox, oldest first."""
-        return [m for key, payload in self.mailbox.drain(kind) if (m := self._decode(kind, key, payload)) is not None]
+        """Decoded messages of one kind waiting in its ring channel, oldest first."""
+        sub = self.rings[kind]
+        out = []
+        while (sample := sub.try_recv()) is not None:
+            msg = self._decode(kind, str(sample.key_expr), sample.payload.to_bytes())
+            if msg is not None:
+                out.append(msg)
+        return out
 
     # ------------------------------------------------------------------ one step
 
@@ -160,17 +149,19 @@ class AgentNode:
         k = self.keys
         r = self.robot
         lockstep = self.s.clock == "lockstep"
-        self.mailbox = _Mailbox(("obs", "odom", "clock"))
+        self.clock_queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         with ExitStack() as stack:
             # entered in order, left in reverse: the token goes first, the publishers last
             self.cmd_pub = stack.enter_context(self.session.declare_publisher(k.cmd_vel(r), congestion_control=zenoh.CongestionControl.BLOCK))
             self.belief_pub = stack.enter_context(self.session.declare_publisher(k.belief(r)))
             stack.callback(self._status, final=True)
             stack.callback(self.publish_zero)
-            stack.enter_context(self.session.declare_subscriber(k.obs(r), self.mailbox.callback("obs", wakes=False)))
-            stack.enter_context(self.session.declare_subscriber(k.odom(r), self.mailbox.callback("odom", wakes=False)))
+            self.rings = {
+                kind: stack.enter_context(self.session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL_CAPACITY)))
+                for kind, key in (("obs", k.obs(r)), ("odom", k.odom(r)))
+            }
             if lockstep:
-                stack.enter_context(self.session.declare_subscriber(k.clock(), self.mailbox.callback("clock", wakes=True)))
+                stack.enter_context(self.session.declare_subscriber(k.clock(), self._on_tick))
             # the token goes last: once it is visible, this agent's subscribers exist
             stack.enter_context(self.session.liveliness().declare_token(k.alive(r, "agent")))
             log.info("%s: agent up (%s, %s clock)", r, self.s.agent.controller, self.s.clock)
@@ -204,26 +195,32 @@ class AgentNode:
         )
 
     def _run_lockstep(self, stop: threading.Event) -> None:
-        inbox, box = self.inbox, self.mailbox
+        inbox = self.inbox
         while not stop.is_set():
+            try:
+                # sleep until the next tick; while one waits for its inputs, look at the rings again soon
+                item: tuple[str, bytes] | None = self.clock_queue.get(timeout=INPUT_POLL if inbox.waiting else IDLE_WAIT)
+            except queue.Empty:
+                item = None
+            while item is not None:
+                tick = self._decode("clock", *item)
+                if tick is not None:
+                    if tick.stop:
+                        log.info("%s: stop tick at step %d", self.robot, tick.step)
+                        return
+                    inbox.add_tick(tick)
+                try:
+                    item = self.clock_queue.get_nowait()
+                except queue.Empty:
+                    item = None
             for m in self._drain("odom"):
                 inbox.add_odom(m)
             for m in self._drain("obs"):
                 inbox.add_obs(m)
-            for tick in self._drain("clock"):
-                if tick.stop:
-                    log.info("%s: stop tick at step %d", self.robot, tick.step)
-                    return
-                inbox.add_tick(tick)
             for ready in inbox.ready():
                 self.stats["periods"] += 1
                 self.step(ready.tick.t, ready.odom, ready.obs.readings, ready.tick.step)
             self._status()
-            # while a tick waits for inputs, their arrival wakes the loop; otherwise only the next tick does
-            box.wake_on_any = inbox.waiting
-            if box.wake_on_any and (box.items["odom"] or box.items["obs"]):
-                continue  # arrived between the drain and the flag: no wake-up was sent for it
-            box.wait(IDLE_WAIT)
 
     def _run_realtime(self, stop: threading.Event) -> None:
         period = self.s.period
