@@ -19,6 +19,7 @@ import numpy as np
 
 from agents.core.agent_step import AgentConfig, AgentCore
 from agents.core.belief import Observations
+from agents.core.kinematics import DEFAULT_DT
 from agents.core.range_bearing import RangeBearingNoise
 
 NOISE = RangeBearingNoise.diagonal(0.5, 0.14)
@@ -73,7 +74,7 @@ def bench(k: int, repeats: int, mode: str) -> tuple[float, float]:
     reading = np.array([1.0, 0.3])
     ours, base = [], []
     for i in range(repeats):
-        t = 0.064 * (i + 1)
+        t = DEFAULT_DT * (i + 1)
         if mode == "schedule":
             seen = np.flatnonzero(due <= t)
             due[seen] += 2.0
@@ -83,7 +84,7 @@ def bench(k: int, repeats: int, mode: str) -> tuple[float, float]:
         t0 = time.perf_counter_ns()
         core.step(t, odom, obs, rng)
         t1 = time.perf_counter_ns()
-        loop.step(0.1, 0.2, 0.064, {int(j): reading for j in seen})
+        loop.step(0.1, 0.2, DEFAULT_DT, {int(j): reading for j in seen})
         t2 = time.perf_counter_ns()
         ours.append(t1 - t0)
         base.append(t2 - t1)

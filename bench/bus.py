@@ -27,10 +27,11 @@ import msgspec
 import numpy as np
 import zenoh
 
-from services.sim.launcher import LaunchSettings, launch
+from agents.core.kinematics import DEFAULT_DT
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, Scenario, WorldSection
 from services.config.zenoh_config import ZenohOptions, make_config
+from services.sim.launcher import LaunchSettings, launch
 
 
 def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> zenoh.Config:
@@ -74,7 +75,7 @@ def raw_round_trip(n: int = 2000) -> np.ndarray:
 
 
 def lockstep(n_agents: int, steps: int) -> tuple[float, np.ndarray]:
-    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=steps * 0.064, world=WorldSection(robots=n_agents))
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=steps * DEFAULT_DT, world=WorldSection(robots=n_agents))
     stamps: dict[int, float] = {}
     with tempfile.TemporaryDirectory() as d:
         res = launch(LaunchSettings(scenario=scn, out=Path(d)), threading.Event(), progress=lambda k, t, p: stamps.__setitem__(k, time.perf_counter()))
@@ -147,7 +148,7 @@ def main() -> None:
         rate, lat = lockstep(n, 150 if args.quick else 400)
         t = f" (target >= {target}: {'met' if rate >= target else 'MISSED'})" if target else ""
         print(
-            f"lockstep, {n:2d} agent processes: {rate:6.1f} steps/s = {rate * 0.064:5.1f}x real time{t}; "
+            f"lockstep, {n:2d} agent processes: {rate:6.1f} steps/s = {rate * DEFAULT_DT:5.1f}x real time{t}; "
             f"tick -> twist p50 {np.median(lat) * 1e3:.2f} ms, p99 {np.percentile(lat, 99) * 1e3:.2f} ms "
             f"(raw round trip p50 {np.median(raw) * 1e3:.2f} ms)"
         )

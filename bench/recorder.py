@@ -24,10 +24,10 @@ from mcap.writer import CompressionType, Writer
 
 from schemas.codec import encode
 from schemas.messages import Pose
-from services.record.mcap_io import read_metadata, read_records, schema_bytes
-from services.record.recorder import Recorder, RecorderSettings
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
+from services.record.mcap_io import read_metadata, read_records, schema_bytes
+from services.record.recorder import Recorder, RecorderSettings
 
 
 def _conf(mode: str, key: str, ep: str) -> zenoh.Config:

@@ -18,8 +18,8 @@ import time
 import msgspec
 import numpy as np
 
-from services.offline.experiment import run_experiment, run_single
 from services.config.scenario import PROFILES, Scenario
+from services.offline.experiment import run_experiment, run_single
 
 
 def one_agent_at_a_time(scn: Scenario, controller: str, runs: int) -> float:

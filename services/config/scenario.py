@@ -190,11 +190,15 @@ class Scenario(_Base):
             pursuit_beta=a.pursuit_beta,
         )
 
-    def formation_distances(self, slot_neighbor: np.ndarray) -> np.ndarray:
-        """(N, K) desired distances [m] to each neighbour slot: the regular polygon of ``formation_diagonal``."""
+    def formation_distance_matrix(self) -> np.ndarray:
+        """(N, N) desired distances [m] between robots: the regular polygon of ``formation_diagonal`` (Fig. 7b)."""
         off = square_offsets(self.world.robots, self.agent.formation_diagonal)
+        return np.linalg.norm(off[:, None, :] - off[None, :, :], axis=-1)
+
+    def formation_distances(self, slot_neighbor: np.ndarray) -> np.ndarray:
+        """(N, K) desired distances [m] to each neighbour slot (``slot_neighbor`` (N, K): the world's slot table)."""
         n = self.world.robots
-        return np.linalg.norm(off[np.arange(n)[:, None]] - off[slot_neighbor], axis=-1)
+        return self.formation_distance_matrix()[np.arange(n)[:, None], slot_neighbor]
 
     def agent_wiring(self, robot: str, graph: bool = True) -> tuple[list[str] | None, dict[str, float] | None, int]:
         """How robot ``robot``'s agent is wired in this scenario: (neighbour slot order, formation distance [m] per
@@ -212,8 +216,8 @@ class Scenario(_Base):
             if not inside:
                 raise ScenarioError(f"the formation law assigns places to the scenario's robots {names[0]}..{names[-1]}, not {robot!r}")
             i = names.index(robot)
-            off = square_offsets(len(names), self.agent.formation_diagonal)
-            distance = {names[j]: float(np.linalg.norm(off[i] - off[j])) for j in range(len(names)) if j != i}
+            row = self.formation_distance_matrix()[i]
+            distance = {names[j]: float(row[j]) for j in range(len(names)) if j != i}
         if inside and graph:
             adjacency = self.world_config().adjacency
             assert adjacency is not None
