@@ -8,7 +8,11 @@ to the tick by their ``tick`` field (the simulator stamps both with the step); a
 does not send the field is matched by time stamp, which holds only while one process stamps all
 three from one float. Ticks are served in order; once a newer tick is ready, older ticks whose
 inputs never came (lost, or published before this agent subscribed) are skipped and counted, and
-inputs of ticks that can no longer be served are dropped and counted.
+inputs of ticks that can no longer be served are dropped and counted. A tick more than
+``MAX_TICK_JUMP`` steps past the last one answered is not the simulator's next step (a forged or
+corrupt tick): it is refused and counted, so it can neither skip the real ticks nor wait forever.
+A tick that repeats the last one answered (a simulator re-sending it after an outage) is reported
+to the caller, which answers it again with the same twist.
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from dataclasses import dataclass
 
 from schemas.messages import Odometry, RangeBearing, Tick
 
-COUNTERS = ("skipped_ticks", "late_ticks", "repeated_ticks", "dropped_inputs", "duplicate_inputs")
+COUNTERS = ("skipped_ticks", "late_ticks", "repeated_ticks", "out_of_range_ticks", "dropped_inputs", "duplicate_inputs")
+MAX_TICK_JUMP = 10_000  # steps (640 s at the paper's dt) past the last tick answered
 
 
 @dataclass(frozen=True)
@@ -33,7 +38,8 @@ def _key(m: Odometry | RangeBearing) -> tuple[str, float]:
 
 class LockstepInbox:
     """stats: ``skipped_ticks`` (never answered), ``late_ticks`` (times more than one tick was waiting),
-    ``repeated_ticks`` (a tick already queued, answered or skipped: not served again), ``dropped_inputs``
+    ``repeated_ticks`` (a tick already queued, answered or skipped: not served again), ``out_of_range_ticks``
+    (more than ``MAX_TICK_JUMP`` steps ahead of the last answered: refused), ``dropped_inputs``
     (inputs of ticks already passed), ``duplicate_inputs`` (a second message for one tick: the newer kept)."""
 
     def __init__(self, stats: dict[str, int] | None = None) -> None:
@@ -66,13 +72,23 @@ class LockstepInbox:
     def add_obs(self, m: RangeBearing) -> None:
         self._put(self.obs, m)
 
-    def add_tick(self, tick: Tick) -> None:
-        passed = self._served is not None and tick.step <= self._served.step
+    @property
+    def last_served(self) -> Tick | None:
+        return self._served
+
+    def add_tick(self, tick: Tick) -> bool:
+        """Queue a tick. True when it repeats the last tick answered: the caller should answer it again."""
+        last = self._served
+        if last is not None and tick.step > last.step + MAX_TICK_JUMP:
+            self.stats["out_of_range_ticks"] += 1
+            return False
+        passed = last is not None and tick.step <= last.step
         if passed or any(tk.step == tick.step for tk in self.ticks):
             self.stats["repeated_ticks"] += 1  # a re-delivered or out-of-order tick: its step is queued, answered or skipped
-            return
+            return last is not None and tick.step == last.step
         self.ticks.append(tick)
         self.ticks.sort(key=lambda tk: tk.step)
+        return False
 
     def _inputs(self, tick: Tick) -> tuple[tuple[str, float] | None, tuple[str, float] | None]:
         def find(table: dict) -> tuple[str, float] | None:
@@ -106,6 +122,10 @@ class LockstepInbox:
             out.append(ReadyTick(tick, self.odom.pop(k_odom), self.obs.pop(k_obs)))  # type: ignore[arg-type]
             self._served = tick
             self._forget_passed()
+            beyond = [tk for tk in self.ticks if tk.step > tick.step + MAX_TICK_JUMP]
+            if beyond:  # queued before any tick was answered: now known not to be the simulator's
+                self.stats["out_of_range_ticks"] += len(beyond)
+                self.ticks = [tk for tk in self.ticks if tk.step <= tick.step + MAX_TICK_JUMP]
 
     def _forget_passed(self) -> None:
         for table in (self.odom, self.obs):

@@ -21,6 +21,12 @@ Decoding, filtering and publishing happen in the loop. Two clocks:
 - ``lockstep``: exactly one twist per tick, stamped with the tick, computed once the tick's
   odometry and readings have arrived (:class:`agents.inbox.LockstepInbox`).
 
+Uniqueness: an agent refuses to start (:class:`agents.presence.AlreadyRunning`) while another
+agent's token for its robot is alive. Supervision in lockstep: until the simulator's token has
+been seen the agent says once what it waits for; once seen, if it has been gone for
+``orphan_timeout`` seconds the agent exits with status 1. A tick that repeats the last one answered
+(a simulator re-sending it after an outage) is answered again with the same twist.
+
 SIGINT/SIGTERM: publish a zero twist, close the session, exit 0.
 """
 
@@ -39,6 +45,7 @@ import zenoh
 from agents.core.belief import BeliefSummary
 from agents.inbox import LockstepInbox
 from agents.neighbors import Neighbors
+from agents.presence import claim
 from agents.settings import AgentSettings
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
@@ -48,6 +55,8 @@ log = logging.getLogger("swarm.agent")
 CHANNEL_CAPACITY = 4096  # samples of one kind waiting in a ring; past it the oldest goes (a counted seq gap)
 CLOCK_LIMIT = 100_000  # ticks waiting for the loop; past it they are counted (clock_overflow) and dropped
 IDLE_WAIT = 0.1  # [s] the longest the loop sleeps without a tick, so a stop is seen promptly
+MAX_SEQ_JUMP = 100_000  # a sequence number this far ahead is a restarted or foreign publisher, not lost messages
+WAITING_NOTE = 2.0  # [s] without a simulator before the agent says what it waits for
 INPUT_POLL = 0.0005  # [s] how often the rings are looked at again while a tick waits for its inputs
 
 
@@ -61,7 +70,7 @@ class AgentNode:
         self.robot = s.robot
         self.rejections = Rejections()
         self.stats = s.stats
-        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "readings_without_odom", "clock_overflow"):
+        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow", "answers_repeated"):
             self.stats.setdefault(k, 0)
         obs_key = self.keys.obs(self.robot)
         self.neighbors = Neighbors(
@@ -70,6 +79,10 @@ class AgentNode:
         self.inbox = LockstepInbox(self.stats)
         self.seq = {"cmd_vel": 0, "belief": 0}
         self._last_seq: dict[str, int] = {}
+        self._last_twist: Twist | None = None
+        self._simulator_seen = False
+        self._simulator_gone_at: float | None = None
+        self.orphaned = False
 
     @property
     def core(self):
@@ -81,7 +94,9 @@ class AgentNode:
         msg = CODECS[kind].decode(payload, key, self.rejections, robot=self.robot if kind != "clock" else None)
         if msg is not None:
             last = self._last_seq.get(kind)
-            if last is not None and msg.seq > last + 1:
+            if last is not None and msg.seq > last + MAX_SEQ_JUMP:
+                self.stats["seq_jumps"] += 1  # not lost messages: a restarted publisher, or a forged number
+            elif last is not None and msg.seq > last + 1:
                 self.stats["seq_gaps"] += msg.seq - last - 1  # lost or overwritten messages: counted
             self._last_seq[kind] = msg.seq
         return msg
@@ -120,6 +135,7 @@ class AgentNode:
         twist = Twist(robot=self.robot, t=t, seq=self.seq["cmd_vel"], u=u, omega=omega, tick=tick)
         self.seq["cmd_vel"] += 1
         self.cmd_pub.put(CODECS["cmd_vel"].encode(twist))
+        self._last_twist = twist
         return twist
 
     def _publish_belief(self, t: float, b: BeliefSummary) -> None:
@@ -145,10 +161,20 @@ class AgentNode:
 
     # ------------------------------------------------------------------ loops
 
+    def _on_simulator(self, sample: zenoh.Sample) -> None:
+        # a Zenoh callback: two assignments, never blocks
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._simulator_seen, self._simulator_gone_at = True, None
+        else:
+            self._simulator_gone_at = time.monotonic()
+
     def run(self, stop: threading.Event) -> int:
+        """Until ``stop`` (or a stop tick); 0, or 1 when a lockstep agent's simulator is gone for good.
+        Raises AlreadyRunning, before declaring anything, when this robot already has an agent."""
         k = self.keys
         r = self.robot
         lockstep = self.s.clock == "lockstep"
+        claim(self.session, k.alive(r, "agent"), f"an agent for robot {r} on swarm {self.s.swarm}")
         self.clock_queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         with ExitStack() as stack:
             # entered in order, left in reverse: the token goes first, the publishers last
@@ -162,6 +188,7 @@ class AgentNode:
             }
             if lockstep:
                 stack.enter_context(self.session.declare_subscriber(k.clock(), self._on_tick))
+                stack.enter_context(self.session.liveliness().declare_subscriber(k.alive("world", "simulator"), self._on_simulator, history=True))
             # the token goes last: once it is visible, this agent's subscribers exist
             stack.enter_context(self.session.liveliness().declare_token(k.alive(r, "agent")))
             log.info("%s: agent up (%s, %s clock)", r, self.s.agent.controller, self.s.clock)
@@ -170,7 +197,7 @@ class AgentNode:
                 self._run_lockstep(stop)
             else:
                 self._run_realtime(stop)
-        return 0
+        return 1 if self.orphaned else 0
 
     def _status(self, final: bool = False) -> None:
         now = time.monotonic()
@@ -194,9 +221,27 @@ class AgentNode:
             st["readings_without_odom"],
         )
 
+    def _supervise(self, started: float) -> bool:
+        """Lockstep: say once what the agent waits for; False once the simulator has been gone too long."""
+        now = time.monotonic()
+        if not self._simulator_seen:
+            if not self._said_waiting and now - started > WAITING_NOTE:
+                self._said_waiting = True
+                log.info("%s: waiting for a simulator on swarm %s (its token %s and ticks on %s)", self.robot, self.s.swarm,
+                         self.keys.alive("world", "simulator"), self.keys.clock())  # fmt: skip
+            return True
+        gone = self._simulator_gone_at
+        if gone is not None and now - gone > self.s.orphan_timeout:
+            log.error("%s: the simulator's token has been gone for %.0f s (--orphan-timeout): exiting", self.robot, now - gone)
+            self.orphaned = True
+            return False
+        return True
+
     def _run_lockstep(self, stop: threading.Event) -> None:
         inbox = self.inbox
-        while not stop.is_set():
+        started = time.monotonic()
+        self._said_waiting = False
+        while not stop.is_set() and self._supervise(started):
             try:
                 # sleep until the next tick; while one waits for its inputs, look at the rings again soon
                 item: tuple[str, bytes] | None = self.clock_queue.get(timeout=INPUT_POLL if inbox.waiting else IDLE_WAIT)
@@ -208,7 +253,11 @@ class AgentNode:
                     if tick.stop:
                         log.info("%s: stop tick at step %d", self.robot, tick.step)
                         return
-                    inbox.add_tick(tick)
+                    if inbox.add_tick(tick) and self._last_twist is not None and self._last_twist.tick == tick.step:
+                        # the simulator re-sent the tick (after an outage): the same answer again
+                        self.stats["answers_repeated"] += 1
+                        last = self._last_twist
+                        self._publish_twist(last.t, last.u, last.omega, last.tick)
                 try:
                     item = self.clock_queue.get_nowait()
                 except queue.Empty:

@@ -24,7 +24,8 @@ class AgentSettings:
     """robot: bus name; neighbors: slot order (from a scenario's graph) or None to add neighbours as they
     are first seen; formation_distance: desired distance [m] per neighbour (formation law);
     generator: the agent's random stream (see :mod:`agents.core.seeding`); period [s]: the real-time
-    control period; odom_timeout [s]: no odometry for this long stops the robot; status_every [s]."""
+    control period; odom_timeout [s]: no odometry for this long stops the robot; status_every [s];
+    orphan_timeout [s]: a lockstep agent whose simulator's liveliness token has been gone this long exits."""
 
     robot: str
     agent: AgentConfig
@@ -37,11 +38,14 @@ class AgentSettings:
     formation_distance: dict[str, float] | None = None
     odom_timeout: float = 0.5
     status_every: float = 10.0
+    orphan_timeout: float = 30.0  # [s] lockstep: exit once the simulator's token has been gone this long
     stats: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, not {self.clock!r}")
+        if self.belief_every < 0:
+            raise ValueError(f"belief_every must be >= 0 (0: never), got {self.belief_every}")
 
     @classmethod
     def from_scenario(

@@ -15,6 +15,8 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
+from agents.presence import AlreadyRunning
+from services.config.paths import PathError
 from services.config.scenario import ScenarioError
 from services.config.zenoh_config import ZenohSetupError
 
@@ -73,7 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except (CLIError, ScenarioError, ZenohSetupError) as exc:
+    except (CLIError, ScenarioError, ZenohSetupError, AlreadyRunning, PathError) as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -7,13 +7,15 @@ import argparse
 from agents.core.agent_step import CONTROLLERS
 from agents.core.kinematics import DEFAULT_DT
 
-from .common import CLIError, add_log_level, one_controller, positive_float
+from .common import CLIError, add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float
 
 NAME = "agent"
 HELP = "run one robot's agent: Bayes filter + control law on its own Zenoh keys"
 DESCRIPTION = (
     "Subscribe to swarm/<swarm>/<robot>/obs, odom and the clock; publish cmd_vel and belief; "
-    "declare swarm/<swarm>/<robot>/alive/agent. SIGINT/SIGTERM publish a zero twist and exit 0."
+    "declare swarm/<swarm>/<robot>/alive/agent. Refuses to start (exit 2) while that token is already alive. "
+    "SIGINT/SIGTERM publish a zero twist and exit 0; a lockstep agent whose simulator is gone for --orphan-timeout "
+    "exits 1, and so does an agent whose launcher died."
 )
 
 
@@ -21,16 +23,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
 
     p.add_argument("--robot", required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
-    p.add_argument("--swarm", default="demo", help="swarm name in the keys (default demo)")
+    add_swarm_argument(p)
     p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
     p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime", help="react in real time or answer the simulator's ticks")
     p.add_argument("--period", type=positive_float, default=DEFAULT_DT, help=f"real-time control period [s] (default {DEFAULT_DT})")
-    p.add_argument("--belief-every", type=int, default=4, help="publish the belief every N steps, 0 = never (default 4)")
+    p.add_argument("--belief-every", type=nonneg_int, default=4, help="publish the belief every N steps, 0 = never (default 4)")
     p.add_argument("--sigma-range", type=positive_float, help="range noise of the board [m] (overrides the scenario)")
     p.add_argument("--sigma-bearing", type=positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
     p.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
     p.add_argument("--status-every", type=positive_float, default=10.0, help="log a status line with counters every S seconds (default 10)")
+    p.add_argument("--orphan-timeout", type=positive_float, default=30.0,
+                   help="lockstep: exit (status 1) once the simulator's liveliness token has been gone this long [s] (default 30)")  # fmt: skip
     add_log_level(p, "info")
     add_zenoh_arguments(p)
 
@@ -41,14 +45,13 @@ def run(args: argparse.Namespace) -> int:
     from agents.node import AgentNode
     from agents.settings import AgentSettings
     from schemas.keys import check_name
-    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.runtime import die_with_parent, parent_fd_from_env, session, setup_logging, stop_on_signals
     from services.config.scenario import Scenario, load_scenario
     from services.config.zenoh_config import options_from_args
 
     setup_logging(args.log_level)
     try:
         check_name(args.robot, "robot")
-        check_name(args.swarm, "swarm")
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     scn = load_scenario(args.scenario) if args.scenario else Scenario()
@@ -72,7 +75,9 @@ def run(args: argparse.Namespace) -> int:
         period=args.period,
         belief_every=args.belief_every,
         status_every=args.status_every,
+        orphan_timeout=args.orphan_timeout,
     )
     stop = stop_on_signals()
+    die_with_parent(stop, parent_fd_from_env())  # started by a launcher: end with it
     with session(options_from_args(args)) as sess:
         return AgentNode(sess, settings).run(stop)

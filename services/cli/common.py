@@ -55,8 +55,33 @@ def number(convert: Callable[[str], V], ok: Callable[[V], bool], what: str) -> C
 
 
 positive_int = number(int, lambda v: v >= 1, "a positive integer")
+nonneg_int = number(int, lambda v: v >= 0, "an integer >= 0")
 positive_float = number(float, lambda v: v > 0 and bool(np.isfinite(v)), "a positive number")
 nonneg_float = number(float, lambda v: v >= 0 and bool(np.isfinite(v)), "a number >= 0")
+
+
+def swarm_name(text: str) -> str:
+    """An argparse type: a swarm name that is safe inside a key (letters, digits, _ and -)."""
+    from schemas.keys import check_name
+
+    try:
+        return check_name(text, "swarm")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def key_expression(text: str) -> str:
+    """An argparse type: a valid Zenoh key expression (``swarm/demo/*/obs``, ``swarm/**``)."""
+    from services.config.zenoh_config import check_key_expr
+
+    try:
+        return check_key_expr(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_swarm_argument(p: argparse.ArgumentParser, default: str | None = "demo", help: str | None = None) -> None:
+    p.add_argument("--swarm", type=swarm_name, default=default, metavar="NAME", help=help or f"swarm name in the keys (default {default})")
 
 
 def add_log_level(p: argparse.ArgumentParser, default: str = "info") -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import CLIError, add_log_level, positive_float
+from .common import CLIError, add_log_level, add_swarm_argument, key_expression, positive_float
 
 NAME = "record"
 HELP = "record the swarm's keys into MCAP (JSON + JSON Schema; Foxglove and the mcap CLI read it)"
@@ -20,8 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
 
     p.add_argument("out", nargs="?", metavar="OUT.mcap")
-    p.add_argument("--key", action="append", default=[], metavar="EXPR", help="key expression to record (repeatable; default swarm/<swarm>/**)")
-    p.add_argument("--swarm", default="demo")
+    p.add_argument("--key", type=key_expression, action="append", default=[], metavar="EXPR", help="key expression to record (repeatable; default swarm/<swarm>/**)")
+    add_swarm_argument(p)
     p.add_argument("--split-size", type=positive_float, metavar="MB", help="start a new file after this many megabytes")
     p.add_argument("--split-duration", type=positive_float, metavar="S", help="start a new file after this many seconds")
     p.add_argument("--chunk-seconds", type=positive_float, default=1.0, help="close a chunk at least this often (default 1 s)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import CLIError, add_log_level, positive_float
+from .common import CLIError, add_log_level, key_expression, positive_float
 
 NAME = "replay"
 HELP = "republish a recording on its original keys"
@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", metavar="IN.mcap")
     p.add_argument("--speed", type=positive_float, default=1.0, help="time scale (default 1 = recorded timing)")
     p.add_argument("--as-fast-as-possible", action="store_true", help="no pacing")
-    p.add_argument("--key", action="append", default=[], metavar="EXPR", help="only keys matching this expression (repeatable)")
+    p.add_argument("--key", type=key_expression, action="append", default=[], metavar="EXPR", help="only keys matching this expression (repeatable)")
     p.add_argument("--loop", action="store_true", help="start again at the end (until interrupted)")
     add_log_level(p, "info")
     add_zenoh_arguments(p)

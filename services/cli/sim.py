@@ -6,13 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import add_log_level, noise_text, one_controller, positive_float, positive_int, revalidated
+from .common import CLIError, add_log_level, add_swarm_argument, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
 
 NAME = "sim"
 HELP = "the main job: embedded router + simulator + one agent process per robot, with progress and a summary"
 DESCRIPTION = (
     "Start an embedded Zenoh router (or join one with --connect), the simulator and N agent processes; "
-    "show sim time and RMSE while running; end with a summary, rmse.csv, rmse.png and trajectories.png in --out."
+    "show sim time and RMSE while running; end with a summary, rmse.csv, rmse.png and trajectories.png in --out. "
+    "Exit status: 0 for a complete run; 1 when it is not (an agent dropped, twists missing, no agent left); "
+    "2 when it cannot start; 130 when interrupted."
 )
 
 
@@ -25,7 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE.toml", help="scenario file (default: the Fig. 6b profile)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="where the embedded router listens, so outside tools can watch")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="join an existing router instead of starting one")
-    p.add_argument("--out", default="out/sim", metavar="DIR", help="output folder (default out/sim)")
+    p.add_argument("--out", default="out/sim", metavar="DIR", help="output folder (default out/sim; locked while the run writes it)")
+    p.add_argument("--force", action="store_true", help="write into an output folder another run holds")
+    add_swarm_argument(p, default=None, help="swarm name in the keys (default: a fresh name with the embedded router, demo with --connect)")
+    p.add_argument("--wait-agents", type=nonneg_float, help="wait this long for agents to be up, or to come back [s] (default 60)")
     p.add_argument("--record", metavar="OUT.mcap", help="record every key of the run into an MCAP file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_log_level(p, "warning")
@@ -36,9 +41,9 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from agents.core.world import pairwise_rmse
-    from services.config.runtime import setup_logging, stop_on_signals
+    from services.config.runtime import EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, setup_logging, stop_on_signals
     from services.config.scenario import PROFILES, load_scenario
-    from services.sim.launcher import LaunchSettings, launch, report
+    from services.sim.launcher import LaunchSettings, check_settings, fresh_swarm_name, launch, report
 
     setup_logging(args.log_level)
     scn = load_scenario(args.scenario) if args.scenario else PROFILES["fig6b"]
@@ -59,10 +64,19 @@ def run(args: argparse.Namespace) -> int:
         out=Path(args.out),
         log_level=args.log_level,
         record=Path(args.record) if args.record else None,
+        swarm=args.swarm or ("demo" if args.connect else fresh_swarm_name()),
+        force=args.force,
     )
+    if args.wait_agents is not None:
+        settings.wait_agents = args.wait_agents
+    try:
+        check_settings(settings)
+    except ValueError as exc:  # PathError included
+        raise CLIError(str(exc)) from None
     print(
         f"swarm sim: {scn.world.robots} agent processes ({settings.controller}), {settings.clock}, {scn.duration:g} s, "
-        f"noise {noise_text(scn)}, seed {scn.seed}" + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
+        f"noise {noise_text(scn)}, seed {scn.seed}, swarm {settings.swarm}"
+        + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
         flush=True,
     )
     steps = scn.steps
@@ -77,4 +91,6 @@ def run(args: argparse.Namespace) -> int:
     res = launch(settings, stop, progress)
     bar.close()
     print(report(settings, res))
-    return 130 if stop.is_set() else 0
+    if stop.is_set():
+        return EXIT_INTERRUPTED
+    return EXIT_OK if res.complete else EXIT_INCOMPLETE

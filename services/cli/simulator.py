@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_log_level, add_scenario_arguments, nonneg_float, one_controller, positive_float, resolve_scenario
+from .common import add_log_level, add_scenario_arguments, add_swarm_argument, nonneg_float, one_controller, positive_float, resolve_scenario
 
 NAME = "simulator"
 HELP = "run the simulator service: poses, readings and odometry out, twists in"
@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--controller", type=one_controller, help="selects the sensing-noise stream of the seed (default: the scenario's first)")
-    p.add_argument("--swarm", default="demo")
+    add_swarm_argument(p)
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
     p.add_argument("--speed", type=positive_float, default=S.speed, help=f"real-time factor (default {S.speed:g})")
     p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")

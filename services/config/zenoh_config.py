@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +61,15 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
     )
 
 
+def check_key_expr(text: str) -> str:
+    """``text`` if Zenoh accepts it as a key expression, else ValueError saying why (one line)."""
+    try:
+        zenoh.KeyExpr(text)
+    except Exception as exc:  # zenoh raises its own ZError
+        raise ValueError(f"{text!r} is not a valid key expression: {_first_line(exc)}") from None
+    return text
+
+
 def make_config(opts: ZenohOptions) -> zenoh.Config:
     if opts.config_file:
         try:
@@ -107,7 +117,10 @@ def _connected(session: zenoh.Session) -> bool:
 
 
 def _first_line(exc: BaseException) -> str:
+    """The message of a Zenoh error without the Rust source location it ends with."""
     text = str(exc).strip().splitlines()
-    return text[0].split("  at ")[0] if text else type(exc).__name__
+    if not text:
+        return type(exc).__name__
+    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", text[0].split("  at ")[0]).rstrip()
 
 

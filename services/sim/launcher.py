@@ -3,7 +3,12 @@
 The agents are fresh interpreters (``python -m services.cli agent ...``), never forks: a forked
 child of a process with an open Zenoh session inherits a dead session. Everything the launcher
 starts (router, session, recorder, agent processes, simulator) is entered on one ``ExitStack``,
-so every exit path stops it, in reverse order.
+so every exit path stops it, in reverse order. If the launcher itself is killed (SIGKILL), its
+agents end too: each holds the read end of the launcher's lifeline pipe and, on Linux,
+``PR_SET_PDEATHSIG`` (:func:`services.config.runtime.die_with_parent`).
+
+Each run's agents read their scenario from a private file of the run (never from the output
+folder, which another run may be rewriting), and the output folder is locked for the run.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from contextlib import ExitStack
@@ -23,7 +29,8 @@ from typing import IO
 import numpy as np
 
 from agents.core.world import CONVERGED_RMSE, time_below
-from services.config.runtime import free_tcp_port, session
+from services.config.paths import OutputLock, writable_dir, writable_file
+from services.config.runtime import PARENT_FD_ENV, free_tcp_port, lifeline, session
 from services.config.scenario import Scenario, encode_scenario
 from services.config.zenoh_config import ZenohOptions
 from services.sim.simulator import SimResult, Simulator, SimulatorSettings
@@ -47,6 +54,22 @@ class LaunchSettings:
     status_every: float = 10.0
     record: Path | None = None
     agent_extra: list[str] = field(default_factory=list)
+    force: bool = False  # share an output folder another run holds
+    orphan_timeout: float = 30.0
+
+
+def fresh_swarm_name() -> str:
+    """A swarm name of its own for a run that starts its own router (unique on this machine while it runs)."""
+    return f"sim-{os.getpid()}"
+
+
+def check_settings(s: LaunchSettings) -> None:
+    """Everything that can be refused before anything starts (PathError / ValueError, one line each)."""
+    if s.connect and s.listen:
+        raise ValueError("--listen sets where the embedded router listens; with --connect no router is started: give one or the other")
+    writable_dir(s.out)
+    if s.record is not None:
+        writable_file(s.record, "recording")
 
 
 @dataclass
@@ -68,6 +91,7 @@ def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: P
         "--connect", endpoint,
         "--log-level", s.log_level,
         "--status-every", str(s.status_every),
+        "--orphan-timeout", str(s.orphan_timeout),
         *s.agent_extra,
     ]  # fmt: skip
 
@@ -76,18 +100,35 @@ class AgentProcesses:
     """The agent processes of a run; a context manager that terminates every one of them on exit."""
 
     def __init__(self, commands: dict[str, list[str]], output=None) -> None:
+        # the lifeline: the children hold its read end; this process alone holds the write end
+        read_end, self._lifeline = lifeline()
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[PARENT_FD_ENV] = str(read_end)
         self.procs: list[subprocess.Popen] = []
-        for robot, cmd in commands.items():
-            out: IO | None = output(robot) if output else None
-            self.procs.append(subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out))
+        self.robots: dict[int, str] = {}
+        self.all_exited = threading.Event()
+        self._ending = threading.Event()  # set once the run is over: exits are expected from then on
+        try:
+            for robot, cmd in commands.items():
+                out: IO | None = output(robot) if output else None
+                proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out, pass_fds=(read_end,))
+                self.procs.append(proc)
+                self.robots[proc.pid] = robot
+        except BaseException:
+            self.terminate(own_exit=0.0)
+            raise
+        finally:
+            os.close(read_end)
 
     def __enter__(self) -> "AgentProcesses":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.terminate()
+        if self._lifeline is not None:
+            os.close(self._lifeline)
+            self._lifeline = None
 
     def watch(self, stop: threading.Event) -> None:
         """Report, from a thread, an agent that dies on its own (the simulator carries on without it)."""
@@ -95,16 +136,18 @@ class AgentProcesses:
 
     def _watch(self, stop: threading.Event) -> None:
         reported: set[int] = set()
-        while not stop.is_set() and len(reported) < len(self.procs):
+        while not stop.is_set() and not self._ending.is_set() and len(reported) < len(self.procs):
             for p in self.procs:
                 rc = p.poll()
                 if rc is not None and p.pid not in reported:
                     reported.add(p.pid)
-                    if rc != 0:
-                        log.warning("agent process %d exited with status %d", p.pid, rc)
+                    log.warning("agent process %d (robot %s) exited with status %d during the run", p.pid, self.robots[p.pid], rc)
             stop.wait(0.2)
+        if len(reported) == len(self.procs):
+            self.all_exited.set()  # none can come back: the simulator need not wait for them
 
     def terminate(self, grace: float = 5.0, own_exit: float = 3.0) -> None:
+        self._ending.set()
         procs = self.procs
         # after a lockstep run the agents leave on the stop tick: give them a moment, so a SIGTERM
         # does not land in an interpreter that is already shutting down (and has its default handlers back)
@@ -163,10 +206,14 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
     progress(step, t, poses): after each step. on_agents(procs): once the agent processes are started.
     agent_output(robot) -> file object for that agent's stderr and stdout (default: inherited).
     """
-    s.out.mkdir(parents=True, exist_ok=True)
-    scenario_file = s.out / "scenario.toml"
-    scenario_file.write_text(encode_scenario(s.scenario))
+    check_settings(s)
     with ExitStack() as stack:
+        stack.enter_context(OutputLock(s.out, force=s.force))
+        text = encode_scenario(s.scenario)
+        (s.out / "scenario.toml").write_text(text)  # for the user; the agents read the run's private copy
+        private = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="swarm-sim-")))
+        scenario_file = private / "scenario.toml"
+        scenario_file.write_text(text)
         if s.connect:
             endpoint = s.connect[0]
             sim_opts = ZenohOptions(mode="peer", connect=tuple(s.connect))
@@ -186,7 +233,7 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
         )
         sim = stack.enter_context(Simulator(sess, sim_settings))
         agents.watch(stop)
-        result = sim.run(stop, on_step=progress)
+        result = sim.run(stop, on_step=progress, agents_gone=agents.all_exited)
         agents.terminate()  # before the recorder stops: the agents' last zero twists are still recorded
         recording = recorder.finish() if recorder is not None else None
     return LaunchResult(**vars(result), recording=recording)
@@ -239,6 +286,10 @@ def report(s: LaunchSettings, res: LaunchResult) -> str:
         f"rejected payloads {res.rejections or 0}; agents dropped {res.dropped_agents or 'none'}",
         f"wrote {out / 'rmse.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}, {out / 'scenario.toml'}",
     ]
+    for o in res.outages:
+        lines.append(f"outage at step {o['step']:.0f}: no route for {o['outage']:.1f} s, resumed after {o['resume']:.1f} s")
     if res.recording is not None:
         lines.append(res.recording)
+    faults = res.faults()
+    lines.append("run complete" if not faults else "run INCOMPLETE: " + "; ".join(faults))
     return "\n".join(lines)

@@ -11,6 +11,15 @@ Publishes every robot's ``pose`` (ground truth), ``obs`` (its range-and-bearing 
 - ``realtime``: paced by the wall clock; each robot follows its latest command, or stops once that
   command is older than ``cmd_timeout`` (deadman).
 
+Supervision (lockstep): the world is never stepped while no agent is alive; the simulator waits up
+to ``wait_agents`` seconds for one to come back, then ends the run early. Losing the route to the
+swarm (this session has no router or peer left, so every token vanished at once) is an outage, not
+the agents' death: the tick in flight is held, and once the route and the agents are back it is
+sent again (agents that had answered answer again with the same twist) and the run resumes; the
+outage and the time to resume are logged and kept in the result. A run is *complete* when every
+step was simulated, no agent was dropped and no twist was missing; ``swarm sim`` exits 0 only then.
+Only one simulator runs a swarm: a second one refuses to start while the first one's token is alive.
+
 The world is :class:`agents.core.world.World` with one run: the same code as the experiment engine.
 """
 
@@ -29,6 +38,7 @@ import zenoh
 
 from agents.core.seeding import world_generators
 from agents.core.world import World, pairwise_rmse
+from agents.presence import claim
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
@@ -63,10 +73,36 @@ class SimResult:
     dropped_agents: list[str] = field(default_factory=list)
     wall_seconds: float = 0.0
     latency: list[float] = field(default_factory=list)
+    steps_planned: int = 0
+    ended_early: str | None = None  # why the run stopped before its last step (None: it did not)
+    outages: list[dict[str, float]] = field(default_factory=list)  # per outage: step, seconds without a route, seconds to resume
 
     @property
     def rmse(self) -> np.ndarray:
         return pairwise_rmse(self.poses)
+
+    @property
+    def complete(self) -> bool:
+        """Every step simulated, no agent dropped, no twist missing."""
+        return (
+            self.ended_early is None
+            and self.poses.shape[0] == self.steps_planned + 1
+            and not self.dropped_agents
+            and self.stats.get("missing_twists", 0) == 0
+        )
+
+    def faults(self) -> list[str]:
+        """What makes the run incomplete, one phrase each (empty for a complete run)."""
+        out = []
+        if self.ended_early is not None:
+            out.append(f"ended early at step {self.poses.shape[0] - 1} of {self.steps_planned}: {self.ended_early}")
+        elif self.poses.shape[0] != self.steps_planned + 1:
+            out.append(f"stopped at step {self.poses.shape[0] - 1} of {self.steps_planned}")
+        if self.dropped_agents:
+            out.append(f"agents dropped: {', '.join(self.dropped_agents)}")
+        if self.stats.get("missing_twists", 0):
+            out.append(f"{self.stats['missing_twists']} twists missing")
+        return out
 
 
 class Simulator:
@@ -88,8 +124,11 @@ class Simulator:
         self.cmds: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
-        self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists")}
+        self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists", "ticks_resent")}
         self.dropped: list[str] = []
+        self.outages: list[dict[str, float]] = []
+        self.ended_early: str | None = None
+        self._seen: set[str] = set()  # realtime: agents alive at the previous step
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
@@ -169,8 +208,14 @@ class Simulator:
 
     # --------------------------------------------------------------- run
 
+    def connected(self) -> bool:
+        """Does this session still reach a router or a peer (a route to the swarm)?"""
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
     def __enter__(self) -> "Simulator":
         k = self.keys
+        claim(self.session, k.alive("world", "simulator"), f"a simulator for swarm {self.s.swarm}")
         with ExitStack() as stack:
 
             def publisher(key: str) -> zenoh.Publisher:
@@ -187,8 +232,17 @@ class Simulator:
     def __exit__(self, *exc: object) -> None:
         self._stack.close()
 
-    def run(self, stop: threading.Event, on_step: Callable[[int, float, np.ndarray], None] | None = None) -> SimResult:
-        """Run the scenario's duration (inside ``with``); ``on_step(step, t, poses (N, 3))`` after each step."""
+    def run(
+        self,
+        stop: threading.Event,
+        on_step: Callable[[int, float, np.ndarray], None] | None = None,
+        agents_gone: threading.Event | None = None,
+    ) -> SimResult:
+        """Run the scenario's duration (inside ``with``); ``on_step(step, t, poses (N, 3))`` after each step.
+
+        agents_gone: set by a launcher once none of its agent processes can come back, so a run without
+        agents ends at once instead of after ``wait_agents``."""
+        self._agents_gone = agents_gone or threading.Event()
         clock = self._clock
         steps = int(round((self.s.duration or self.s.scenario.duration) / self.world.cfg.dt))
         poses = np.empty((steps + 1, len(self.names), 3))
@@ -204,6 +258,8 @@ class Simulator:
                 if stop.is_set():
                     break
                 if self.s.clock == "lockstep":
+                    if not self._await_agents(step, stop):
+                        break
                     self._lockstep_step(step, clock, stop)
                 else:
                     self._realtime_step(step, t_start)
@@ -227,6 +283,9 @@ class Simulator:
             list(self.dropped),
             time.monotonic() - t_start,
             list(self.latency),
+            steps,
+            self.ended_early,
+            list(self.outages),
         )
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
@@ -240,12 +299,75 @@ class Simulator:
         if missing:
             log.warning("starting without agents for %s: those robots stand still", ", ".join(missing))
 
+    def _await_agents(self, step: int, stop: threading.Event) -> bool:
+        """Lockstep, before a step: True once some agent is alive; False (the run ends) when none comes back."""
+        if self.alive_agents():
+            return True
+        t0 = time.monotonic()
+        deadline = t0 + self.s.wait_agents
+        log.warning("step %d: no live agent; not stepping a world nobody drives (waiting up to %g s for agents)", step, self.s.wait_agents)
+        outage_from: float | None = None
+        while not stop.is_set():
+            now = time.monotonic()
+            if self.alive_agents():
+                log.warning("step %d: agents %s back after %.1f s; resuming", step, ", ".join(sorted(self.alive_agents())), now - t0)
+                if outage_from is not None:
+                    self.outages.append({"step": step, "outage": now - outage_from, "resume": now - t0})
+                return True
+            if self._agents_gone.is_set():
+                self.ended_early = "every agent process has exited"
+                break
+            if not self.connected():
+                if outage_from is None:
+                    outage_from = now
+                    log.warning("step %d: this simulator has no route to the swarm (no router or peer): pausing", step)
+                deadline = now + self.s.wait_agents  # the wait counts from the route's return
+            if now > deadline:
+                self.ended_early = f"no live agent for {self.s.wait_agents:g} s (--wait-agents)"
+                break
+            time.sleep(0.05)
+        if self.ended_early:
+            log.error("step %d: %s: ending the run", step, self.ended_early)
+        return False
+
+    def _ride_out_outage(self, step: int, waiting_for: set[str], stop: threading.Event) -> bool:
+        """The route to the swarm is gone mid-tick: hold the tick until the route and the agents in ``waiting_for``
+        are back (at most ``wait_agents`` after the route returns); True if the tick is to be sent again."""
+        t0 = time.monotonic()
+        log.warning("step %d: lost the route to the swarm (agents %s unreachable): pausing the run", step, ", ".join(sorted(waiting_for)))
+        route_back: float | None = None
+        while not stop.is_set():
+            now = time.monotonic()
+            if self.connected():
+                if route_back is None:
+                    route_back = now
+                    log.warning("step %d: route back after %.1f s; waiting for the agents", step, now - t0)
+                if waiting_for <= self.alive_agents():
+                    break
+                if now - route_back > self.s.wait_agents:
+                    break
+            else:
+                route_back = None
+            time.sleep(0.05)
+        else:
+            return False
+        now = time.monotonic()
+        back = waiting_for & self.alive_agents()
+        outage = (route_back if route_back is not None else now) - t0
+        self.outages.append({"step": step, "outage": outage, "resume": now - t0})
+        log.warning("step %d: resumed %.1f s after the route was lost (outage %.1f s); agents back: %s",
+                    step, now - t0, outage, ", ".join(sorted(back)) or "none")  # fmt: skip
+        return bool(back)
+
+    def _send_tick(self, obs, step: int) -> float:
+        self._publish_state(obs, step)
+        t_tick = time.monotonic()
+        self._clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=step, step=step, dt=self.world.cfg.dt)))
+        return t_tick
+
     def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
         obs = self.world.sense(self.rng)
-        self._publish_state(obs, step)
-        t = self.world.t
-        t_tick = time.monotonic()
-        clock.put(CODECS["clock"].encode(Tick(t=t, seq=step, step=step, dt=self.world.cfg.dt)))
+        t_tick = self._send_tick(obs, step)
         expected = self.alive_agents()
         got: dict[str, tuple[float, float]] = {}
         deadline = time.monotonic() + self.s.tick_timeout
@@ -256,9 +378,19 @@ class Simulator:
             try:
                 key, payload, arrived = self.cmds.get(timeout=min(remaining, 0.05))
             except queue.Empty:
-                # an agent whose token is gone will never answer: drop it now, not at the timeout
                 now_alive = self.alive_agents()
-                for gone in sorted(expected - now_alive - got.keys()):
+                lost = expected - now_alive - got.keys()
+                if lost and not self.connected():
+                    # every token vanished because this session lost its route: an outage, not deaths
+                    if self._ride_out_outage(step, expected - got.keys(), stop):
+                        self.stats["ticks_resent"] += 1
+                        t_tick = self._send_tick(obs, step)
+                        deadline = time.monotonic() + self.s.tick_timeout
+                        continue
+                    now_alive = self.alive_agents()
+                    lost = expected - now_alive - got.keys()
+                # an agent whose token is gone will never answer: drop it now, not at the timeout
+                for gone in sorted(lost):
                     log.warning("agent %s left at step %d: its robot stops", gone, step)
                     self.dropped.append(gone)
                 expected &= now_alive | got.keys()
@@ -294,6 +426,12 @@ class Simulator:
             if twist is not None:
                 self._latest[robot] = (twist.u, twist.omega, at)  # type: ignore[index]
                 self.stats["twists"] += 1
+        alive = self.alive_agents()
+        if self.connected():
+            for gone in sorted(self._seen - alive):
+                log.warning("agent %s left at step %d: its robot stops (deadman)", gone, step)
+                self.dropped.append(gone)
+            self._seen = alive
         obs = self.world.sense(self.rng)
         self._publish_state(obs, None)
         now = time.monotonic()
