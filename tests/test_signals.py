@@ -27,14 +27,15 @@ EXIT_WITHIN = 2.0  # [s]
 UP_WITHIN = 30.0  # [s] a fresh interpreter imports numpy and zenoh: slow on a loaded machine
 
 
-def interrupt(p, what: str, i: int) -> None:  # type: ignore[no-untyped-def]
+def interrupt(p, what: str, i: int, expected: int = 0) -> None:  # type: ignore[no-untyped-def]
+    """SIGINT, then a clean exit within EXIT_WITHIN: 0 for a service (its normal end), 130 for a bounded run cut short."""
     p.send_signal(signal.SIGINT)
     try:
         rc = p.wait(timeout=EXIT_WITHIN)
     except subprocess.TimeoutExpired:
         pytest.fail(f"{what}, start {i + 1} of {REPEATS}: still running {EXIT_WITHIN:g} s after SIGINT\n{p.output()}")
-    # 130 would mean the interrupt reached main() as KeyboardInterrupt instead of the command's stop event
-    assert rc == 0, f"{what}, start {i + 1} of {REPEATS}: exit status {rc} after SIGINT\n{p.output()}"
+    assert rc == expected, f"{what}, start {i + 1} of {REPEATS}: exit status {rc} after SIGINT, not {expected}\n{p.output()}"
+    assert "Traceback" not in p.output(), p.output()
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +88,7 @@ def test_simulator_stops_on_sigint(router: str, procs) -> None:  # type: ignore[
             except queue.Empty:
                 pytest.fail(f"simulator, start {i + 1}: no liveliness token within {UP_WITHIN:g} s (exit {p.poll()})\n{p.output()}")
             assert kind == zenoh.SampleKind.PUT, kind
-            interrupt(p, "simulator", i)
+            interrupt(p, "simulator", i, expected=130)  # its run had a defined end: interrupted, incomplete
             p.wait_for_line("simulated", timeout=5)  # its summary line: run() returned, not killed
             try:
                 kind = events.get(timeout=10)

@@ -19,6 +19,7 @@ from agents.presence import AlreadyRunning
 from services.config.paths import PathError
 from services.config.scenario import ScenarioError
 from services.config.zenoh_config import ZenohSetupError
+from services.record.mcap_io import RecordingError
 
 from .common import CLIError
 
@@ -75,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
-    except (CLIError, ScenarioError, ZenohSetupError, AlreadyRunning, PathError) as exc:
+    except (CLIError, ScenarioError, ZenohSetupError, AlreadyRunning, PathError, RecordingError) as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

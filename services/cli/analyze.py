@@ -20,9 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.offline.analysis import analyze_file
+    from services.record.mcap_io import check_recording
 
-    if not Path(args.input).exists():
-        raise CLIError(f"no such file: {args.input}")
+    check_recording(args.input, recover=args.recover)
     out = Path(args.out or Path("out") / (Path(args.input).stem + "-analysis"))
     try:
         print(analyze_file(Path(args.input), out, recover=args.recover))

@@ -16,6 +16,7 @@ from agents.core.agent_step import CONTROLLERS
 from services.config.scenario import PROFILES, Scenario, decode_scenario, encode_scenario, load_scenario
 
 V = TypeVar("V")
+REBUILD_HINT = "rebuild it with swarm record --recover BROKEN FIXED"
 
 
 class CLIError(Exception):

@@ -65,7 +65,11 @@ def run(args: argparse.Namespace) -> int:
         flush=True,
     )
     bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
-    res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
+    try:
+        res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
+    except ValueError as exc:
+        bar.close()
+        raise CLIError(str(exc)) from None
     bar.close()
     written = write_outputs(res, out, trajectories=args.trajectories)
     print(format_summary(res.summary()))

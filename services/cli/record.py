@@ -34,19 +34,20 @@ def run(args: argparse.Namespace) -> int:
     from schemas.keys import Keys
     from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
+    from services.config.paths import writable_file
     from services.record.mcap_io import recover
     from services.record.recorder import Recorder, RecorderSettings, format_stats
 
     setup_logging(args.log_level)
     if args.recover:
         broken, fixed = Path(args.recover[0]), Path(args.recover[1])
-        if not broken.exists():
-            raise CLIError(f"no such file: {broken}")
+        writable_file(fixed, "recovered file")
         n, ch = recover(broken, fixed)
         print(f"recovered {n} messages on {ch} channels from {broken} into {fixed}")
         return 0
     if not args.out:
         raise CLIError("give the output file: swarm record OUT.mcap (or --recover BROKEN FIXED)")
+    writable_file(Path(args.out), "recording")
     keys = Keys(args.swarm)
     settings = RecorderSettings(
         out=Path(args.out),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import CLIError, controllers, positive_int
+from .common import REBUILD_HINT, CLIError, controllers, positive_int
 
 NAME = "refilter"
 HELP = "re-run a recording's readings through other filters, side by side"
@@ -29,9 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.offline.refilter import refilter
+    from services.record.mcap_io import check_recording
 
-    if not Path(args.input).exists():
-        raise CLIError(f"no such file: {args.input}")
+    check_recording(args.input, hint=REBUILD_HINT)
     out = Path(args.out or Path("out") / (Path(args.input).stem + "-refilter"))
     try:
         print(refilter(Path(args.input), args.controller, args.particles, out, seed=args.seed))

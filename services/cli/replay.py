@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from .common import CLIError, add_log_level, key_expression, positive_float
+from .common import REBUILD_HINT, add_log_level, key_expression, positive_float
 
 NAME = "replay"
 HELP = "republish a recording on its original keys"
@@ -28,15 +29,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.runtime import EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
+    from services.record.mcap_io import check_recording
     from services.record.replay import replay
 
     setup_logging(args.log_level)
-    if not Path(args.input).exists():
-        raise CLIError(f"no such file: {args.input}")
+    check_recording(args.input, hint=REBUILD_HINT)
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
         n, bad = replay(sess, Path(args.input), stop, keys=list(args.key), speed=None if args.as_fast_as_possible else args.speed, loop=args.loop)
     print(f"replayed {n} messages from {args.input}" + (f"; {bad} records that are not valid messages skipped" if bad else ""))
-    return 0
+    if stop.is_set() and not args.loop:
+        return EXIT_INTERRUPTED
+    if n == 0:
+        wanted = " or ".join(args.key) or "any key"
+        print(f"swarm replay: nothing replayed: no valid message of {args.input} matches {wanted}", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    return EXIT_OK

@@ -10,7 +10,9 @@ NAME = "simulator"
 HELP = "run the simulator service: poses, readings and odometry out, twists in"
 DESCRIPTION = (
     "Simulate a scenario's robots behind their keys. Lockstep (default): tick, wait for every live "
-    "agent's twist, integrate. --realtime: paced by the wall clock, deadman stop on stale commands."
+    "agent's twist, integrate; never steps a world with no live agent. --realtime: paced by the wall clock, deadman "
+    "stop on stale commands. Refuses to start while another simulator runs the swarm. Exit status: 0 for a complete "
+    "run, 1 when it is not (an agent dropped, twists missing, no agent left), 2 when it cannot start, 130 when interrupted."
 )
 
 
@@ -34,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.runtime import EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
     from services.sim.simulator import Simulator, SimulatorSettings
 
@@ -54,4 +56,8 @@ def run(args: argparse.Namespace) -> int:
     with session(options_from_args(args)) as sess, Simulator(sess, settings) as sim:
         res = sim.run(stop)
     print(f"simulated {res.times[-1]:.2f} s in {res.wall_seconds:.1f} s; final RMSE {res.rmse[-1]:.3f} m; {res.stats}")
-    return 0
+    faults = res.faults()
+    print("run complete" if not faults else "run INCOMPLETE: " + "; ".join(faults), flush=True)
+    if stop.is_set():
+        return EXIT_INTERRUPTED
+    return EXIT_OK if res.complete else EXIT_INCOMPLETE

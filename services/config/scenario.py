@@ -37,6 +37,9 @@ Resampling = Literal[tuple(SCHEMES)]  # type: ignore[valid-type]
 SaturationName = Literal[tuple(SATURATIONS)]  # type: ignore[valid-type]
 
 
+MAX_STEPS = 10_000_000  # a run's trajectory (steps x robots x 3 floats) must fit in memory: 0.96 GB for 4 robots
+
+
 class ScenarioError(ValueError):
     """A scenario that cannot be run, with the offending key in the message."""
 
@@ -71,7 +74,8 @@ class NoiseSection(_Base):
     """Range-and-bearing noise: ``sigma_range`` [m], ``sigma_bearing`` [rad], or a full ``covariance``
     [[m^2, m rad], [m rad, rad^2]] (overrides the sigmas), or ``measured = true`` for the paper's Fig. 5 matrix."""
 
-    sigma_range: Positive = 0.15
+    # the defaults are Fig. 6b's, so an empty file, no file and the fig6b profile mean the same noise
+    sigma_range: Positive = 0.5
     sigma_bearing: Positive = 0.14
     covariance: tuple[tuple[float, float], tuple[float, float]] | None = None
     measured: bool = False
@@ -243,6 +247,12 @@ def decode_scenario(data: bytes | str, origin: str = "scenario") -> Scenario:
         raise ScenarioError(f"{origin}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{origin}: not valid TOML: {exc}") from None
+    if scn.steps > MAX_STEPS:
+        days = MAX_STEPS * scn.world.dt / 86400
+        raise ScenarioError(
+            f"{origin}: duration: {scn.duration:g} s is {scn.duration / scn.world.dt:.3g} steps of {scn.world.dt:g} s; "
+            f"a run holds at most {MAX_STEPS} steps ({days:.1f} days at this dt)"
+        )
     try:
         scn.world_config()  # graph, poses and noise checks, with key names
     except ScenarioError as exc:

@@ -32,6 +32,7 @@ from services.config.scenario import Scenario
 
 DEFAULT_BLOCK_RUNS = 25
 SUMMARY_TIMES = (10.0, 20.0, 30.0, 60.0)
+MAX_CURVE_BYTES = 4e9  # the (runs, steps) RMSE curves of every controller are kept in memory
 
 
 def block_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
@@ -142,6 +143,12 @@ def run_experiment(
     if block_runs < 1:
         raise ValueError(f"block_runs must be >= 1, got {block_runs}")
     scn.world_config()  # fail before starting workers
+    curves = scn.runs * len(controllers) * (scn.steps + 1) * 8
+    if curves > MAX_CURVE_BYTES:
+        raise ValueError(
+            f"{scn.runs} runs x {len(controllers)} controllers x {scn.steps + 1} steps need {curves / 1e9:.1f} GB for the RMSE curves "
+            f"(at most {MAX_CURVE_BYTES / 1e9:.0f} GB): fewer runs or a shorter duration"
+        )
     jobs = max(1, jobs if jobs is not None else (os.cpu_count() or 1))
     blocks = [(b, min(block_runs, scn.runs - b * block_runs)) for b in range((scn.runs + block_runs - 1) // block_runs)]
     # the particle filter dominates the cost: schedule its blocks first so the workers finish together

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from mcap.decoder import DecoderFactory
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -73,17 +74,63 @@ def complete_records(f: BinaryIO) -> Iterator[object]:
         log.info("stopped at a truncated record (%s)", type(exc).__name__)
 
 
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(ValueError):
+    """A file that cannot be read as a recording, said in one line (with what to try, where something would help)."""
+
+
+def check_recording(path: str | Path, recover: bool = False, hint: str = "read it with --recover") -> Path:
+    """``path`` if it can be read as an MCAP recording (``recover``: even without its summary); RecordingError otherwise.
+
+    hint: what the message suggests for a file whose recorder was killed (a readable start, no summary).
+    """
+    from services.config.paths import PathError, readable_file
+
+    p = Path(path)
+    try:
+        readable_file(p, "recording")
+    except PathError as exc:
+        raise RecordingError(str(exc)) from None
+    with open(p, "rb") as f:
+        head = f.read(len(MAGIC))
+        if head != MAGIC:
+            raise RecordingError(f"recording {p}: not an MCAP file (it does not start with the MCAP magic)")
+        if recover:
+            return p
+        f.seek(-len(MAGIC), 2)
+        complete = f.read(len(MAGIC)) == MAGIC
+        if complete:
+            f.seek(0)
+            try:
+                complete = make_reader(f).get_summary() is not None
+            except Exception:
+                complete = False
+    if not complete:
+        raise RecordingError(f"recording {p}: truncated or without its summary (was its recorder killed?): {hint}")
+    return p
+
+
 def read_records(path: str | Path, topics: Iterable[str] | None = None, recover: bool = False) -> Iterator[Record]:
     """Decoded messages of a file. ``recover``: read records in file order, which tolerates a file whose
-    summary (or tail) is missing, e.g. after a recorder was killed; only complete chunks are returned."""
+    summary (or tail) is missing, e.g. after a recorder was killed; only complete chunks are returned.
+
+    RecordingError (one line) for a file that is not a readable recording; see :func:`check_recording`."""
     wanted = set(topics) if topics is not None else None
+    check_recording(path, recover)
     with open(path, "rb") as f:
         if recover:
             yield from _stream(f, wanted)
             return
         reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
-        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted) if wanted else None):
-            yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded)
+        try:
+            for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted) if wanted else None):
+                yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded)
+        except (McapError, ValueError) as exc:
+            if isinstance(exc, RecordingError):
+                raise
+            raise RecordingError(f"recording {path}: unreadable past some point ({type(exc).__name__}): read it with --recover") from None
 
 
 def _stream(f: BinaryIO, wanted: set[str] | None) -> Iterator[Record]:
@@ -107,6 +154,7 @@ def _stream(f: BinaryIO, wanted: set[str] | None) -> Iterator[Record]:
 
 
 def read_metadata(path: str | Path, recover: bool = False) -> dict[str, dict[str, str]]:
+    check_recording(path, recover)
     with open(path, "rb") as f:
         if recover:
             return {rec.name: dict(rec.metadata) for rec in complete_records(f) if isinstance(rec, Metadata)}
@@ -116,6 +164,7 @@ def read_metadata(path: str | Path, recover: bool = False) -> dict[str, dict[str
 
 def recover(broken: Path, fixed: Path) -> tuple[int, int]:
     """Rewrite every complete record of ``broken`` into a well-formed ``fixed``; (messages, channels)."""
+    check_recording(broken, recover=True)
     n = 0
     with open(broken, "rb") as src, open(fixed, "wb") as dst:
         w = Writer(dst, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
