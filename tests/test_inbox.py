@@ -311,3 +311,56 @@ def test_stats_dict_is_shared_and_preserves_existing_counts() -> None:
     inbox.add_obs(r)
     inbox.ready()
     assert stats["skipped_ticks"] == 3
+
+
+# ---------------------------------------------------------------- forged ticks, re-sent ticks
+
+
+def test_a_forged_tick_far_ahead_is_refused_and_cannot_skip_the_real_ones() -> None:
+    from agents.inbox import MAX_TICK_JUMP
+
+    inbox = LockstepInbox()
+    for s in (0, 1):
+        o, r = inputs(s)
+        inbox.add_odom(o)
+        inbox.add_obs(r)
+        inbox.add_tick(tick(s))
+    assert [g.tick.step for g in inbox.ready()] == [0, 1]
+    forged = Tick(t=1.0, seq=10**18, step=10**18, dt=DT)
+    assert inbox.add_tick(forged) is False
+    assert inbox.stats["out_of_range_ticks"] == 1 and not inbox.waiting
+    inbox.add_tick(tick(1 + MAX_TICK_JUMP))  # the edge of the window is still a possible next step
+    assert inbox.stats["out_of_range_ticks"] == 1 and inbox.waiting
+    o, r = inputs(2)
+    inbox.add_odom(o)
+    inbox.add_obs(r)
+    inbox.add_tick(tick(2))
+    assert [g.tick.step for g in inbox.ready()] == [2]
+    assert inbox.stats["skipped_ticks"] == 0
+
+
+def test_a_forged_tick_before_anything_was_answered_is_dropped_once_a_real_one_is() -> None:
+    from agents.inbox import MAX_TICK_JUMP
+
+    inbox = LockstepInbox()
+    inbox.add_tick(Tick(t=1.0, seq=10**18, step=10**18, dt=DT))  # nothing answered yet: no window to judge by
+    o, r = inputs(5)
+    inbox.add_odom(o)
+    inbox.add_obs(r)
+    inbox.add_tick(tick(5))
+    assert [g.tick.step for g in inbox.ready()] == [5]
+    assert inbox.stats["out_of_range_ticks"] == 1
+    assert not inbox.waiting, "the forged tick must not wait for inputs forever"
+    assert 10**18 > 5 + MAX_TICK_JUMP
+
+
+def test_a_tick_resent_after_it_was_answered_asks_for_the_answer_again() -> None:
+    inbox = LockstepInbox()
+    o, r = inputs(3)
+    inbox.add_odom(o)
+    inbox.add_obs(r)
+    assert inbox.add_tick(tick(3)) is False
+    assert [g.tick.step for g in inbox.ready()] == [3]
+    assert inbox.add_tick(tick(3)) is True  # the last tick answered, again: answer it again
+    assert inbox.add_tick(tick(2)) is False  # an older one: not answered again
+    assert inbox.ready() == [] and not inbox.waiting

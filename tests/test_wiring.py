@@ -76,3 +76,17 @@ def test_refilter_reproduces_a_formation_recording(tmp_path: Path) -> None:
     recorded = np.isfinite(same.du)
     assert recorded.sum() >= scn.steps - 1
     assert np.abs(same.du[recorded]).max() == 0.0 and np.abs(same.dw[recorded]).max() == 0.0
+
+
+def test_a_sequence_number_far_ahead_is_a_jump_not_lost_messages() -> None:
+    """A forged Tick with seq = 10**18 once made an agent count 7.5e20 lost messages."""
+    from agents.node import AgentNode
+    from schemas.codec import CODECS
+    from schemas.messages import Tick
+
+    node = AgentNode(None, AgentSettings.from_scenario(PROFILES["fig6b"], "r0", controller="basic"))  # type: ignore[arg-type]
+    key = "swarm/demo/clock"
+    for seq in (0, 1, 3, 10**18, 4):
+        assert node._decode("clock", key, CODECS["clock"].encode(Tick(t=0.0, seq=seq, step=seq, dt=0.064))) is not None
+    assert node.stats["seq_gaps"] == 1  # 1 -> 3: one message lost
+    assert node.stats["seq_jumps"] == 1  # 3 -> 10**18: not 10**18 lost messages
