@@ -8,19 +8,36 @@ query is not a lock), which the simulator's drop accounting and the access-contr
 
 from __future__ import annotations
 
+import threading
+
 import zenoh
 
 QUERY_TIMEOUT = 2.0  # [s] how long to wait for the routers' answers about a token
+SETTLE = 0.5  # [s] how long a fresh session listens for the tokens already alive before deciding there is none
 
 
 class AlreadyRunning(RuntimeError):
     """Another process holds the token this one must hold alone."""
 
 
-def token_alive(session: zenoh.Session, key: str, timeout: float = QUERY_TIMEOUT) -> bool:
-    """Is a liveliness token matching ``key`` alive on the bus (as far as ``session`` can see)?"""
-    replies = session.liveliness().get(key, timeout=timeout)
-    return any(reply.ok is not None for reply in replies)
+def token_alive(session: zenoh.Session, key: str, timeout: float = QUERY_TIMEOUT, settle: float = SETTLE) -> bool:
+    """Is a liveliness token matching ``key`` alive on the bus (as far as ``session`` can see)?
+
+    A query alone is not enough: a peer session that has just connected may not have received the
+    router's token declarations yet, and a query then finds nothing (measured: 13 misses in 20). A
+    liveliness subscriber with ``history`` is sent the tokens that are alive as soon as it is
+    declared, so the answer is the query's or, within ``settle`` seconds, the subscriber's.
+    """
+    seen = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+
+    with session.liveliness().declare_subscriber(key, on_token, history=True):
+        if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=timeout)):
+            return True
+        return seen.wait(settle)
 
 
 def claim(session: zenoh.Session, key: str, what: str) -> None:

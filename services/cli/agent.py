@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from agents.node import AgentNode
     from agents.settings import AgentSettings
     from schemas.keys import check_name
-    from services.config.runtime import die_with_parent, parent_fd_from_env, session, setup_logging, stop_on_signals
+    from services.config.runtime import EXIT_INCOMPLETE, die_with_parent, parent_fd_from_env, session, setup_logging, stop_on_signals
     from services.config.scenario import Scenario, load_scenario
     from services.config.zenoh_config import options_from_args
 
@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         orphan_timeout=args.orphan_timeout,
     )
     stop = stop_on_signals()
-    die_with_parent(stop, parent_fd_from_env())  # started by a launcher: end with it
+    orphaned = die_with_parent(stop, parent_fd_from_env())  # started by a launcher: end with it
     with session(options_from_args(args)) as sess:
-        return AgentNode(sess, settings).run(stop)
+        rc = AgentNode(sess, settings).run(stop)
+    return EXIT_INCOMPLETE if orphaned() else rc

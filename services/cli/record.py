@@ -32,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from schemas.keys import Keys
+    from services.config.paths import writable_file
     from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
-    from services.config.paths import writable_file
     from services.record.mcap_io import recover
     from services.record.recorder import Recorder, RecorderSettings, format_stats
 

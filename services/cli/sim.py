@@ -88,8 +88,10 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"t={t:5.1f}s RMSE={float(pairwise_rmse(pose)):.3f}m")
 
     stop = stop_on_signals()
-    res = launch(settings, stop, progress)
-    bar.close()
+    try:
+        res = launch(settings, stop, progress)
+    finally:
+        bar.close()
     print(report(settings, res))
     if stop.is_set():
         return EXIT_INTERRUPTED

@@ -20,7 +20,7 @@ import signal
 import socket
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import zenoh
@@ -117,14 +117,20 @@ def lifeline() -> tuple[int, int]:
     return r, w
 
 
-def die_with_parent(stop: threading.Event, fd: int | None = None) -> None:
-    """Make this process stop when the process that started it dies.
+def die_with_parent(stop: threading.Event, fd: int | None = None) -> Callable[[], bool]:
+    """Make this process stop when the process that started it dies; returns ``orphaned()``, true once it has.
 
     Linux: ``PR_SET_PDEATHSIG`` sends SIGTERM, which sets ``stop`` through :func:`stop_on_signals`'s
     handler. Everywhere: with ``fd`` (the read end of the launcher's :func:`lifeline`), a thread waits
-    for end-of-file on it and sets ``stop``. Either way the process ends as on SIGTERM: cleanly.
+    for end-of-file on it and sets ``stop``. Either way the process ends as on SIGTERM: cleanly, and
+    ``orphaned()`` tells the command to exit 1 (a launcher that vanished is a fault, not a request).
     """
     parent = os.getppid()
+    lost = threading.Event()
+
+    def orphaned() -> bool:
+        return lost.is_set() or os.getppid() != parent
+
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None, use_errno=True)
@@ -142,9 +148,11 @@ def die_with_parent(stop: threading.Event, fd: int | None = None) -> None:
             except OSError:
                 pass
             log.error("the launcher that started this process is gone: stopping")
+            lost.set()
             stop.set()
 
         threading.Thread(target=watch, name="lifeline", daemon=True).start()
+    return orphaned
 
 
 def parent_fd_from_env() -> int | None:

@@ -67,9 +67,11 @@ def check_settings(s: LaunchSettings) -> None:
     """Everything that can be refused before anything starts (PathError / ValueError, one line each)."""
     if s.connect and s.listen:
         raise ValueError("--listen sets where the embedded router listens; with --connect no router is started: give one or the other")
-    writable_dir(s.out)
     if s.record is not None:
         writable_file(s.record, "recording")
+    writable_dir(s.out)
+    with OutputLock(s.out, force=s.force):  # refused now rather than once the run has begun (held again by launch)
+        pass
 
 
 @dataclass

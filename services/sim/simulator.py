@@ -128,7 +128,7 @@ class Simulator:
         self.dropped: list[str] = []
         self.outages: list[dict[str, float]] = []
         self.ended_early: str | None = None
-        self._seen: set[str] = set()  # realtime: agents alive at the previous step
+        self._seen: set[str] = set()  # agents alive at the previous step
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
@@ -301,11 +301,14 @@ class Simulator:
 
     def _await_agents(self, step: int, stop: threading.Event) -> bool:
         """Lockstep, before a step: True once some agent is alive; False (the run ends) when none comes back."""
-        if self.alive_agents():
+        alive = self.alive_agents()
+        self._note_departures(step, alive)
+        if alive:
             return True
         t0 = time.monotonic()
-        deadline = t0 + self.s.wait_agents
-        log.warning("step %d: no live agent; not stepping a world nobody drives (waiting up to %g s for agents)", step, self.s.wait_agents)
+        # at step 0 the start has already waited wait_agents for the agents to come up
+        deadline = t0 + (0.0 if step == 0 and self.s.wait_agents > 0 else self.s.wait_agents)
+        log.warning("step %d: no live agent; not stepping a world nobody drives (waiting up to %g s for agents)", step, deadline - t0)
         outage_from: float | None = None
         while not stop.is_set():
             now = time.monotonic()
@@ -365,10 +368,22 @@ class Simulator:
         self._clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=step, step=step, dt=self.world.cfg.dt)))
         return t_tick
 
+    def _note_departures(self, step: int, alive: set[str]) -> None:
+        """Drop the agents that drove the last step and whose token is gone while this session has its route
+        (an agent that left between two ticks, after answering the last one, is dropped too)."""
+        if not self.connected():
+            return
+        for gone in sorted(self._seen - alive):
+            log.warning("agent %s left before step %d: its robot stops", gone, step)
+            if gone not in self.dropped:
+                self.dropped.append(gone)
+        self._seen = set(alive)
+
     def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
         obs = self.world.sense(self.rng)
         t_tick = self._send_tick(obs, step)
         expected = self.alive_agents()
+        self._note_departures(step, expected)
         got: dict[str, tuple[float, float]] = {}
         deadline = time.monotonic() + self.s.tick_timeout
         while expected - got.keys() and not stop.is_set():
@@ -392,7 +407,9 @@ class Simulator:
                 # an agent whose token is gone will never answer: drop it now, not at the timeout
                 for gone in sorted(lost):
                     log.warning("agent %s left at step %d: its robot stops", gone, step)
-                    self.dropped.append(gone)
+                    if gone not in self.dropped:
+                        self.dropped.append(gone)
+                    self._seen.discard(gone)
                 expected &= now_alive | got.keys()
                 continue
             robot, twist = self._decode_twist(key, payload)
@@ -426,12 +443,7 @@ class Simulator:
             if twist is not None:
                 self._latest[robot] = (twist.u, twist.omega, at)  # type: ignore[index]
                 self.stats["twists"] += 1
-        alive = self.alive_agents()
-        if self.connected():
-            for gone in sorted(self._seen - alive):
-                log.warning("agent %s left at step %d: its robot stops (deadman)", gone, step)
-                self.dropped.append(gone)
-            self._seen = alive
+        self._note_departures(step, self.alive_agents())
         obs = self.world.sense(self.rng)
         self._publish_state(obs, None)
         now = time.monotonic()

@@ -1,0 +1,416 @@
+"""Faults on real processes and real Zenoh over loopback: a launcher killed, a simulator killed, every
+agent terminated, the router lost and restarted mid-run (client mode and peer mode).
+
+Every test starts its processes through the ``procs`` fixture, waits on lines, ticks or process exits
+with deadlines (never on a sleep), prints what it measured (``-s`` shows it), and checks at its end
+that every process it started, and every child of those, is gone (``/proc/<pid>/stat``: absent, a
+zombie, or a reused pid all count as gone).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from schemas.codec import CODECS, Rejections
+from schemas.keys import Keys
+from services.config.runtime import free_tcp_port
+from services.config.zenoh_config import ZenohOptions, make_config
+
+SWARM = [sys.executable, "-m", "services.cli"]
+UP_WITHIN = 30.0  # [s] fresh interpreters import numpy and zenoh: slow on a loaded 2-core machine
+ORPHANS_GONE_WITHIN = 5.0  # [s] a killed `swarm sim`'s agents
+ORPHAN_TIMEOUT = 2.0  # [s] --orphan-timeout of the agent whose simulator is killed
+ORPHAN_SLACK = 4.0  # [s] on top of it: the token's disappearance, the agent's shutdown
+SIM_ENDS_WITHIN = 12.0  # [s] a `swarm sim` whose agents all exited ("well before" --wait-agents 30)
+RESTART_RUN = 150.0  # [s] simulated: about 2300 lockstep steps, ~5 s of wall time with 4 agents in client mode
+KILL_AT_STEP = 400  # the router is killed once the clock has passed this step: mid-run
+RUN_ENDS_WITHIN = 60.0  # [s] after the router is back
+PR_SET_CHILD_SUBREAPER = 36
+
+
+# ---------------------------------------------------------------------------------- processes
+
+
+def _stat(pid: int) -> tuple[str, int, int] | None:
+    """(state, ppid, start time) of a process from /proc/<pid>/stat; None when there is no such process."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rest = text.rsplit(")", 1)[1].split()  # after the command name, which may hold spaces and parentheses
+    return rest[0], int(rest[1]), int(rest[19])  # fields 3, 4 and 22
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit() and (st := _stat(int(name))) is not None and st[1] == pid:
+            out.append(int(name))
+    return sorted(out)
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+class ProcessTree:
+    """Every process a test started and every child of those seen so far, by (pid, start time)."""
+
+    def __init__(self) -> None:
+        self.known: dict[int, int] = {}
+
+    def add_tree(self, pid: int) -> None:
+        st = _stat(pid)
+        if st is None or st[0] in "ZX":
+            return
+        self.known[pid] = st[2]
+        for c in children_of(pid):
+            self.add_tree(c)
+
+    def is_running(self, pid: int) -> bool:
+        st = _stat(pid)
+        return st is not None and st[0] not in "ZX" and st[2] == self.known.get(pid, st[2])
+
+    def running(self) -> list[int]:
+        return [pid for pid in self.known if self.is_running(pid)]
+
+    def wait_gone(self, pids: list[int], timeout: float) -> dict[int, float]:
+        """Seconds until each of ``pids`` was gone (polled every 5 ms); the ones still running are left out."""
+        t0 = time.monotonic()
+        gone: dict[int, float] = {}
+        while len(gone) < len(pids) and time.monotonic() - t0 < timeout:
+            for pid in pids:
+                if pid not in gone and not self.is_running(pid):
+                    gone[pid] = time.monotonic() - t0
+            time.sleep(0.005)  # polling for the deadline, not a synchronisation
+        return gone
+
+
+def nothing_left(procs, tree: ProcessTree, what: str) -> None:  # type: ignore[no-untyped-def]
+    """End of a test: whatever is still running gets the fixture's SIGTERM (then SIGKILL); then not one
+    process the test started, nor a child of one, may still run."""
+    for p in procs.started:
+        if p.poll() is None:
+            tree.add_tree(p.pid)
+    procs.cleanup()
+    left = set(tree.known) - set(tree.wait_gone(list(tree.known), 10.0))
+    assert not left, f"{what}: still running after the test: " + "; ".join(f"{pid}: {cmdline(pid)}" for pid in sorted(left))
+    print(f"[{what}] all {len(tree.known)} processes started by the test (and their children) are gone")
+
+
+def exit_status(p, timeout: float, what: str) -> tuple[int, float]:  # type: ignore[no-untyped-def]
+    """(exit status, seconds waited)."""
+    t0 = time.monotonic()
+    try:
+        rc = p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{what}: still running {timeout:g} s later\n{p.output()}")
+    return rc, time.monotonic() - t0
+
+
+def stderr_lines(p, needle: str) -> list[str]:  # type: ignore[no-untyped-def]
+    return [ln.rstrip() for ln in p.lines["stderr"] if needle in ln]
+
+
+# ---------------------------------------------------------------------------------- bus helpers
+
+
+@pytest.fixture(scope="module")
+def scenario_text(module_procs) -> str:  # type: ignore[no-untyped-def]
+    """The README's way: `swarm experiment fig6b --runs 1 --dump-scenario`."""
+    p = module_procs.start([*SWARM, "experiment", "fig6b", "--runs", "1", "--dump-scenario"])
+    rc, _ = exit_status(p, UP_WITHIN, "dump-scenario")
+    p.close_streams()
+    assert rc == 0, p.output()
+    text = "".join(p.lines["stdout"])
+    assert "robots = 4" in text, text
+    return text
+
+
+def write_scenario(tmp_path: Path, text: str, robots: int) -> Path:
+    f = tmp_path / f"s{robots}.toml"
+    f.write_text(text.replace("robots = 4", f"robots = {robots}"))
+    return f
+
+
+def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
+    """Watch the swarm's clock through a client session of the test until a tick of ``step`` or later;
+    that tick's step. The session is closed before returning (the router is still there then)."""
+    ticks: queue.Queue[bytes] = queue.Queue()
+    key = Keys(swarm).clock()
+    rej = Rejections()
+    deadline = time.monotonic() + timeout
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.declare_subscriber(
+        key, lambda sample: ticks.put(sample.payload.to_bytes())
+    ):
+        while True:
+            try:
+                tick = CODECS["clock"].decode(ticks.get(timeout=max(0.01, deadline - time.monotonic())), key, rej)
+            except queue.Empty:
+                pytest.fail(f"no tick of step {step} or later on {key} within {timeout:g} s")
+            if tick is not None and tick.step >= step:
+                return tick.step
+
+
+def start_router(procs, endpoint: str):  # type: ignore[no-untyped-def]
+    p = procs.start([*SWARM, "router", "--listen", endpoint])
+    p.wait_for_line("listening", timeout=UP_WITHIN)
+    return p
+
+
+def agent_pids(sim) -> list[int]:  # type: ignore[no-untyped-def]
+    pids = children_of(sim.pid)
+    agents = [pid for pid in pids if " agent " in f" {cmdline(pid)} "]
+    assert len(agents) == 4, f"children of swarm sim {sim.pid}: " + "; ".join(f"{c}: {cmdline(c)}" for c in pids)
+    return agents
+
+
+# ---------------------------------------------------------------------------------- 1. orphans of a killed launcher
+
+
+def kill_sim_and_reap(procs, tmp_path: Path) -> tuple[dict[int, float], dict[int, int], ProcessTree, object]:  # type: ignore[no-untyped-def]
+    """Start `swarm sim` (lockstep, 600 s: still running), SIGKILL it once its agents are up; per agent pid
+    the seconds until it was gone and its exit status. The test process is a child subreaper meanwhile,
+    so the orphaned agents become its children and their exit statuses can be read."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    assert libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+    tree = ProcessTree()
+    statuses: dict[int, int] = {}
+    try:
+        sim = procs.start([*SWARM, "sim", "--duration", "600", "--out", str(tmp_path / "out"), "--quiet", "--log-level", "info"])
+        sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
+        tree.add_tree(sim.pid)
+        agents = agent_pids(sim)
+        sim.kill()
+        t0 = time.monotonic()
+        sim.wait()
+        gone: dict[int, float] = {}
+        while len(gone) < len(agents) and time.monotonic() - t0 < 2 * ORPHANS_GONE_WITHIN:
+            for pid in agents:
+                if pid in gone:
+                    continue
+                try:
+                    done, status = os.waitpid(pid, os.WNOHANG)
+                except ChildProcessError:  # not reparented to us (cannot happen with the subreaper), or already reaped
+                    done, status = (pid, -1) if not tree.is_running(pid) else (0, 0)
+                if done:
+                    gone[pid] = time.monotonic() - t0
+                    statuses[pid] = os.waitstatus_to_exitcode(status) if status != -1 else -1
+            time.sleep(0.005)  # polling for the deadline, not a synchronisation
+    finally:
+        libc.prctl(PR_SET_CHILD_SUBREAPER, 0, 0, 0, 0)
+    sim.close_streams()  # the orphans held the launcher's stderr: it ends once they are gone
+    return gone, statuses, tree, sim
+
+
+def test_agents_of_a_killed_sim_are_gone_within_5_s(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    gone, statuses, tree, sim = kill_sim_and_reap(procs, tmp_path)
+    agents = [pid for pid in tree.known if pid != sim.pid]
+    per_agent = ", ".join(f"{pid}: {gone[pid]:.3f}" if pid in gone else f"{pid}: STILL RUNNING" for pid in agents)
+    print(f"\n[orphans] swarm sim SIGKILLed with 4 agents running; agent gone after (s): {per_agent}")
+    print(f"[orphans] the last one gone after {max(gone.values(), default=float('nan')):.3f} s; exit statuses {statuses}")
+    print("[orphans] " + "\n[orphans] ".join(stderr_lines(sim, "launcher that started this process is gone")))
+    assert len(gone) == 4, f"agents still running {2 * ORPHANS_GONE_WITHIN:g} s after the launcher's SIGKILL: " + ", ".join(
+        f"{pid}: {cmdline(pid)}" for pid in agents if pid not in gone
+    )
+    assert max(gone.values()) < ORPHANS_GONE_WITHIN, f"orphaned agents took {max(gone.values()):.2f} s to go\n{sim.output()}"
+    nothing_left(procs, tree, "orphans")
+
+
+def test_agents_of_a_killed_sim_exit_with_status_1(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """services/config/runtime.py's table and `swarm agent --help`: an agent whose launcher went away exits 1."""
+    gone, statuses, tree, sim = kill_sim_and_reap(procs, tmp_path)
+    print(f"\n[orphan status] agents of the SIGKILLed swarm sim exited with {statuses} after {gone}")
+    nothing_left(procs, tree, "orphan status")
+    assert len(statuses) == 4, statuses
+    assert all(rc == 1 for rc in statuses.values()), (
+        f"agents whose launcher died exited with {sorted(statuses.values())}, not 1 (documented: 'an agent whose simulator "
+        f"or launcher went away' exits 1)\n{sim.output()}"
+    )
+
+
+# ---------------------------------------------------------------------------------- 2. the simulator of a lockstep agent dies
+
+
+def test_lockstep_agent_exits_1_once_its_simulator_is_gone(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
+    scn = write_scenario(tmp_path, scenario_text, robots=2)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    swarm = f"faults-orphan-{os.getpid()}"
+    tree = ProcessTree()
+    router = start_router(procs, endpoint)
+    agent = procs.start([*SWARM, "agent", "--robot", "r0", "--scenario", str(scn), "--controller", "bayesian", "--clock", "lockstep",
+                         "--swarm", swarm, "--connect", endpoint, "--mode", "client", "--orphan-timeout", str(ORPHAN_TIMEOUT),
+                         "--log-level", "info"])  # fmt: skip
+    agent.wait_for_line("agent up", stream="stderr", timeout=UP_WITHIN)
+    sim = procs.start([*SWARM, "simulator", "--scenario", str(scn), "--controller", "bayesian", "--swarm", swarm, "--connect", endpoint,
+                       "--mode", "client", "--wait-agents", "1", "--tick-timeout", "2", "--duration", "600", "--log-level", "info"])  # fmt: skip
+    sim.wait_for_line("simulator up", stream="stderr", timeout=UP_WITHIN)
+    # r1 has no agent: after --wait-agents the world steps with r0 alone; 50 ticks reached in seconds
+    # (not 2 s each) prove that r0's agent answers them, so it has seen the simulator
+    step = wait_for_step(endpoint, swarm, 50, UP_WITHIN)
+    for p in procs.started:
+        tree.add_tree(p.pid)
+    sim.kill()
+    t0 = time.monotonic()
+    sim.wait()
+    rc, _ = exit_status(agent, ORPHAN_TIMEOUT + ORPHAN_SLACK + 5.0, "agent after its simulator's SIGKILL")
+    elapsed = time.monotonic() - t0
+    why = stderr_lines(agent, "token has been gone")
+    print(f"\n[simulator gone] simulator SIGKILLed at step >= {step}; the agent (--orphan-timeout {ORPHAN_TIMEOUT:g}) "
+          f"exited with status {rc} after {elapsed:.2f} s; {why}")  # fmt: skip
+    assert rc == 1, f"agent exit status {rc}, not 1\n{agent.output()}"
+    assert elapsed < ORPHAN_TIMEOUT + ORPHAN_SLACK, f"the agent took {elapsed:.2f} s to exit\n{agent.output()}"
+    assert elapsed >= ORPHAN_TIMEOUT, f"the agent exited after {elapsed:.2f} s, before its orphan timeout\n{agent.output()}"
+    assert any("simulator's token has been gone" in ln for ln in why), agent.output()
+    assert "Traceback" not in agent.output(), agent.output()
+    router.send_signal(signal.SIGTERM)
+    rc_router, _ = exit_status(router, 10.0, "router after SIGTERM")
+    assert rc_router == 0, router.output()
+    nothing_left(procs, tree, "simulator gone")
+
+
+# ---------------------------------------------------------------------------------- 3. every agent of a swarm sim terminated
+
+
+def test_sim_ends_incomplete_at_once_when_every_agent_exited(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    tree = ProcessTree()
+    sim = procs.start([*SWARM, "sim", "--duration", "600", "--wait-agents", "30", "--out", str(tmp_path / "out"), "--quiet",
+                       "--log-level", "info"])  # fmt: skip
+    sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
+    tree.add_tree(sim.pid)
+    agents = agent_pids(sim)
+    t0 = time.monotonic()
+    for pid in agents:
+        os.kill(pid, signal.SIGTERM)
+    rc, _ = exit_status(sim, 30.0 + 15.0, "swarm sim after SIGTERM to all its agents")
+    elapsed = time.monotonic() - t0
+    sim.close_streams()
+    verdict = [ln.rstrip() for ln in sim.lines["stdout"] if ln.startswith("run ")]
+    exits = stderr_lines(sim, "exited with status")
+    print(f"\n[agents terminated] swarm sim exited with status {rc} {elapsed:.2f} s after SIGTERM to its 4 agents; {verdict}")
+    print("[agents terminated] " + "\n[agents terminated] ".join(exits + stderr_lines(sim, "ending the run")))
+    assert rc == 1, f"exit status {rc}, not 1\n{sim.output()}"
+    assert verdict and verdict[-1].startswith("run INCOMPLETE"), sim.output()
+    assert "every agent process has exited" in verdict[-1], f"the verdict does not say why: {verdict[-1]}"
+    assert elapsed < SIM_ENDS_WITHIN, f"swarm sim took {elapsed:.1f} s to end (its --wait-agents is 30 s)\n{sim.output()}"
+    assert "Traceback" not in sim.output(), sim.output()
+    nothing_left(procs, tree, "agents terminated")
+
+
+# ---------------------------------------------------------------------------------- 4, 5. the router lost and restarted mid-run
+
+
+def router_restart(procs, tmp_path: Path, scenario_text: str, mode: str, down: float, tag: str) -> None:  # type: ignore[no-untyped-def]
+    scn = write_scenario(tmp_path, scenario_text, robots=4)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    swarm = f"faults-{mode}-{os.getpid()}"
+    tree = ProcessTree()
+    router = start_router(procs, endpoint)
+    sim = procs.start([*SWARM, "simulator", "--scenario", str(scn), "--controller", "bayesian", "--swarm", swarm, "--connect", endpoint,
+                       "--mode", mode, "--wait-agents", "20", "--duration", str(RESTART_RUN), "--log-level", "info"])  # fmt: skip
+    agent_args = ["--scenario", str(scn), "--controller", "bayesian", "--clock", "lockstep", "--swarm", swarm, "--connect", endpoint,
+                  "--mode", mode, "--log-level", "info"]  # fmt: skip
+    agents = [procs.start([*SWARM, "agent", "--robot", r, *agent_args]) for r in ("r0", "r1", "r2", "r3")]
+    sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
+    t_run = time.monotonic()
+    step = wait_for_step(endpoint, swarm, KILL_AT_STEP, UP_WITHIN)
+    for p in procs.started:
+        tree.add_tree(p.pid)
+    router.kill()
+    t_kill = time.monotonic()
+    router.wait()
+    seen_loss = None
+    if mode == "client":
+        # every process reached the swarm through this router alone: the simulator must notice
+        sim.wait_for_line("route to the swarm", stream="stderr", timeout=down + 10.0)
+        seen_loss = time.monotonic() - t_kill
+    remaining = t_kill + down - time.monotonic()
+    if remaining > 0:
+        time.sleep(remaining)  # the outage's length: the fault being injected, not a synchronisation
+    router2 = start_router(procs, endpoint)
+    t_back = time.monotonic()
+    tree.add_tree(router2.pid)
+    rc, _ = exit_status(sim, RUN_ENDS_WITHIN, f"simulator after the router's restart ({mode} mode)")
+    t_end = time.monotonic()
+    sim.close_streams()
+    out = "".join(sim.lines["stdout"])
+    err = sim.lines["stderr"]
+    outage = [ln.rstrip() for ln in err if re.search(r"route|no live agent|resum|left at step|back after", ln)]
+    resumed = [re.search(r"resumed ([\d.]+) s after the route was lost \(outage ([\d.]+) s\)", ln) for ln in err]
+    resumed = [m for m in resumed if m]
+    agent_rcs = [exit_status(a, 15.0, f"agent {a.args[5]} after the run")[0] for a in agents]
+    print(f"\n[router {tag}] {mode} mode: router SIGKILLed at step >= {step} ({t_kill - t_run:.2f} s into the run), "
+          f"restarted {t_back - t_kill:.2f} s later (listening again); the simulator noticed the loss after "
+          + (f"{seen_loss:.2f} s" if seen_loss is not None else "- (not waited for in peer mode)")
+          + f"; the run ended {t_end - t_back:.2f} s after the restart ({t_end - t_run:.2f} s in all), simulator exit status {rc}, "
+          f"agents {agent_rcs}")  # fmt: skip
+    for m in resumed:
+        print(f"[router {tag}] simulator: outage {m.group(2)} s, resumed {m.group(1)} s after the route was lost")
+    print(f"[router {tag}] " + f"\n[router {tag}] ".join(outage + [ln for ln in out.splitlines() if ln.startswith(("simulated", "run "))]))
+    assert rc == 0, f"simulator exit status {rc} after a {down:g} s router restart ({mode} mode)\n{sim.output()}"
+    assert "run complete" in out, sim.output()
+    assert not [ln for ln in err if "left at step" in ln], f"agents dropped during the outage\n{sim.output()}"
+    if mode == "client":
+        assert resumed, f"no 'resumed ... after the route was lost' line\n{sim.output()}"
+    assert agent_rcs == [0, 0, 0, 0], "\n".join(a.output() for a in agents)
+    assert "Traceback" not in sim.output() + "".join(a.output() for a in agents)
+    router2.send_signal(signal.SIGTERM)
+    rc_router, _ = exit_status(router2, 10.0, "restarted router after SIGTERM")
+    assert rc_router == 0, router2.output()
+    nothing_left(procs, tree, f"router {tag}")
+
+
+@pytest.mark.parametrize("down", [1.0, 3.0], ids=["down-1s", "down-3s"])
+def test_client_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str, down: float) -> None:  # type: ignore[no-untyped-def]
+    router_restart(procs, tmp_path, scenario_text, "client", down, f"client, down {down:g} s")
+
+
+def test_peer_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
+    router_restart(procs, tmp_path, scenario_text, "peer", 1.0, "peer, down 1 s")
+
+
+# ---------------------------------------------------------------------------------- 6. one agent terminated mid-run
+
+DROP_ATTEMPTS = 3  # the agent's token may go just before or just after a tick is sent: a few runs see both orders
+
+
+def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """README ("Time"): an agent that disappears is dropped and its robot stops; `swarm sim` exits 0 only for a
+    complete run (no agent dropped). A run that lost r1's agent at step ~100 of 625 may not say "run complete"."""
+    tree = ProcessTree()
+    bad: list[str] = []
+    for attempt in range(DROP_ATTEMPTS):
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        swarm = f"faults-drop-{os.getpid()}-{attempt}"
+        sim = procs.start([*SWARM, "sim", "--duration", "40", "--out", str(tmp_path / f"out{attempt}"), "--quiet", "--log-level", "info",
+                           "--listen", endpoint, "--swarm", swarm])  # fmt: skip
+        sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
+        tree.add_tree(sim.pid)
+        victim = next(pid for pid in agent_pids(sim) if " --robot r1 " in f" {cmdline(pid)} ")
+        step = wait_for_step(endpoint, swarm, 100, UP_WITHIN)
+        os.kill(victim, signal.SIGTERM)
+        rc, _ = exit_status(sim, 60.0, "swarm sim after SIGTERM to r1's agent")
+        sim.close_streams()
+        verdict = [ln.rstrip() for ln in sim.lines["stdout"] if ln.startswith(("run ", "twists "))]
+        notes = stderr_lines(sim, "left at step") + stderr_lines(sim, "exited with status")
+        print(f"\n[one agent terminated, run {attempt + 1}] r1's agent SIGTERMed at step >= {step} of 625; swarm sim exit status {rc}; "
+              f"{verdict}; {notes}")  # fmt: skip
+        if not (rc == 1 and verdict and verdict[-1].startswith("run INCOMPLETE") and "agents dropped: r1" in verdict[-1]):
+            bad.append(f"run {attempt + 1}: r1's agent exited at step ~{step} of 625, yet exit status {rc} and {verdict}\n{sim.output()}")
+            break  # one such run is the finding
+    nothing_left(procs, tree, "one agent terminated")
+    assert not bad, bad[0]
