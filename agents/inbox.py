@@ -76,6 +76,10 @@ class LockstepInbox:
     def last_served(self) -> Tick | None:
         return self._served
 
+    def is_restart(self, tick: Tick) -> bool:
+        """A tick before the last one answered: a new simulator run, not a late tick (one simulator sends them in order)."""
+        return self._served is not None and tick.step < self._served.step
+
     def add_tick(self, tick: Tick) -> bool:
         """Queue a tick. True when it repeats the last tick answered: the caller should answer it again."""
         last = self._served

@@ -25,7 +25,8 @@ Uniqueness: an agent refuses to start (:class:`agents.presence.AlreadyRunning`) 
 agent's token for its robot is alive. Supervision in lockstep: until the simulator's token has
 been seen the agent says once what it waits for; once seen, if it has been gone for
 ``orphan_timeout`` seconds the agent exits with status 1. A tick that repeats the last one answered
-(a simulator re-sending it after an outage) is answered again with the same twist.
+(a simulator re-sending it after an outage) is answered again with the same twist; a tick before
+it means the simulator started a new run, and the agent exits with status 1.
 
 SIGINT/SIGTERM: publish a zero twist, close the session, exit 0.
 """
@@ -253,7 +254,12 @@ class AgentNode:
                     if tick.stop:
                         log.info("%s: stop tick at step %d", self.robot, tick.step)
                         return
-                    if inbox.add_tick(tick) and self._last_twist is not None and self._last_twist.tick == tick.step:
+                    if inbox.is_restart(tick):
+                        # this agent's beliefs and random stream belong to the old run: a new run needs new agents
+                        log.error("%s: the simulator started again (tick %d after %d): exiting", self.robot, tick.step, inbox.last_served.step)
+                        self.orphaned = True
+                        return
+                    if inbox.add_tick(tick) and self._last_twist is not None:
                         # the simulator re-sent the tick (after an outage): the same answer again
                         self.stats["answers_repeated"] += 1
                         last = self._last_twist

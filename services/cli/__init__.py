@@ -2,9 +2,9 @@
 
 Every command module has ``NAME``, ``HELP`` (one line for ``swarm --help``), ``DESCRIPTION``,
 ``add_arguments(parser)`` and ``run(args) -> int``. ``run`` only builds its service's settings
-from the arguments and calls the service; what a command does lives in the service.
-Modules are imported when the parser is built, but each imports its service (numpy, zenoh,
-matplotlib) only inside ``run``, so ``swarm --help`` stays fast.
+from the arguments and calls the service; what a command does lives in the service. The heavy
+parts of a service (matplotlib, the experiment engine, the simulator) are imported inside ``run``;
+the error types ``main`` turns into one line pull in numpy, msgspec, mcap and zenoh (about 0.2 s).
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ COMMANDS = (
     "replay",
     "analyze",
     "refilter",
+    "tracker",
+    "fake_swistrack",
     "experiment",
     "check_condition",
     "schema",

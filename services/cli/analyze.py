@@ -19,11 +19,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.config.paths import writable_dir
     from services.offline.analysis import analyze_file
     from services.record.mcap_io import check_recording
 
     check_recording(args.input, recover=args.recover)
-    out = Path(args.out or Path("out") / (Path(args.input).stem + "-analysis"))
+    out = writable_dir(Path(args.out or Path("out") / (Path(args.input).stem + "-analysis")))
     try:
         print(analyze_file(Path(args.input), out, recover=args.recover))
     except ValueError as exc:

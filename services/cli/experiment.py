@@ -50,15 +50,17 @@ def run(args: argparse.Namespace) -> int:
     if args.dump_scenario:
         sys.stdout.write(encode_scenario(scn))
         return 0
+    import signal
+
     from tqdm import tqdm
 
+    from services.config.paths import OutputLock, writable_dir
     from services.offline.experiment import format_summary, run_experiment, write_outputs
 
-    out = Path(args.out or f"out/{scn.name}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise CLIError(f"cannot create output folder {out}: {exc.strerror}") from None
+    out = writable_dir(Path(args.out or f"out/{scn.name}"))
+    lock = OutputLock(out).__enter__()  # held until the process ends: no other run writes this folder meanwhile
+    del lock
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM ends it as Ctrl-C does: status 130
     print(
         f"{scn.name}: {scn.runs} runs x {', '.join(scn.controllers)}; {scn.world.robots} robots, "
         f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",

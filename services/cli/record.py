@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     if args.recover:
         broken, fixed = Path(args.recover[0]), Path(args.recover[1])
+        if broken.exists() and fixed.exists() and broken.resolve() == fixed.resolve():
+            raise CLIError(f"--recover {broken} {fixed}: the fixed file must be another file (writing it would empty the broken one)")
         writable_file(fixed, "recovered file")
         n, ch = recover(broken, fixed)
         print(f"recovered {n} messages on {ch} channels from {broken} into {fixed}")

@@ -28,11 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.config.paths import writable_dir
     from services.offline.refilter import refilter
     from services.record.mcap_io import check_recording
 
     check_recording(args.input, hint=REBUILD_HINT)
-    out = Path(args.out or Path("out") / (Path(args.input).stem + "-refilter"))
+    out = writable_dir(Path(args.out or Path("out") / (Path(args.input).stem + "-refilter")))
     try:
         print(refilter(Path(args.input), args.controller, args.particles, out, seed=args.seed))
     except ValueError as exc:

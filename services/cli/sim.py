@@ -89,10 +89,10 @@ def run(args: argparse.Namespace) -> int:
 
     stop = stop_on_signals()
     try:
-        res = launch(settings, stop, progress)
+        res = launch(settings, stop, progress, finish=lambda r: report(settings, r))
     finally:
         bar.close()
-    print(report(settings, res))
+    print(res.report)
     if stop.is_set():
         return EXIT_INTERRUPTED
     return EXIT_OK if res.complete else EXIT_INCOMPLETE

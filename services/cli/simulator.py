@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")
     p.add_argument("--tick-timeout", type=positive_float, default=S.tick_timeout, help=f"lockstep: longest wait for the agents' twists [s] (default {S.tick_timeout:g})")
     p.add_argument("--wait-agents", type=nonneg_float, default=S.wait_agents,
-                   help=f"wait this long for all agents to be up before starting [s]; 0: start at once (default {S.wait_agents:g})")  # fmt: skip
+                   help=f"wait this long for all agents to be up before starting, and for one to come back when none is left [s] (default {S.wait_agents:g})")  # fmt: skip
     add_log_level(p, "info")
     add_zenoh_arguments(p)
 

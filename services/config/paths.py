@@ -91,7 +91,10 @@ class OutputLock:
 
     def __enter__(self) -> "OutputLock":
         path = self.folder / LOCK_NAME
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise PathError(f"output folder {self.folder}: cannot open its lock file {LOCK_NAME}: {_reason(exc)}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:

@@ -124,12 +124,17 @@ def die_with_parent(stop: threading.Event, fd: int | None = None) -> Callable[[]
     handler. Everywhere: with ``fd`` (the read end of the launcher's :func:`lifeline`), a thread waits
     for end-of-file on it and sets ``stop``. Either way the process ends as on SIGTERM: cleanly, and
     ``orphaned()`` tells the command to exit 1 (a launcher that vanished is a fault, not a request).
+    Without ``fd`` the process was not started by a launcher: nothing is armed.
     """
     parent = os.getppid()
     lost = threading.Event()
 
     def orphaned() -> bool:
-        return lost.is_set() or os.getppid() != parent
+        return lost.is_set() or (fd is not None and os.getppid() != parent)
+
+    if fd is None:
+        # not started by a launcher (a robot's start script, a shell): it lives on its own
+        return orphaned
 
     if sys.platform.startswith("linux"):
         try:

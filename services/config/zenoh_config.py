@@ -103,7 +103,7 @@ def open_session(opts: ZenohOptions, wait_connected: float = 3.0) -> zenoh.Sessi
         raise ZenohSetupError(f"cannot open a zenoh {opts.mode} session ({where}): {_first_line(exc)}") from None
     if opts.connect and opts.mode != "router":
         deadline = time.monotonic() + wait_connected
-        while not _connected(session):
+        while not connected(session):
             if time.monotonic() > deadline:
                 session.close()
                 raise ZenohSetupError(f"no zenoh router or peer answered at {', '.join(opts.connect)} within {wait_connected:g} s")
@@ -111,7 +111,8 @@ def open_session(opts: ZenohOptions, wait_connected: float = 3.0) -> zenoh.Sessi
     return session
 
 
-def _connected(session: zenoh.Session) -> bool:
+def connected(session: zenoh.Session) -> bool:
+    """Does ``session`` reach a router or a peer?"""
     info = session.info
     return bool(list(info.routers_zid()) or list(info.peers_zid()))
 

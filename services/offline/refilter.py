@@ -135,7 +135,7 @@ def refilter(path: Path, controllers: list[str], particles: list[int], out: Path
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "refilter.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["variant", "mean_error_m", "median_error_m", "error_60s_window_m", "rms_du_mps", "rms_domega_radps"])
+        w.writerow(["variant", "mean_error_m", "median_error_m", "error_last_10s_m", "rms_du_mps", "rms_domega_radps"])
         rows = []
         for v in variants:
             late = v.times >= v.times[-1] - 10.0

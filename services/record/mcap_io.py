@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from mcap.decoder import DecoderFactory
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -127,9 +126,9 @@ def read_records(path: str | Path, topics: Iterable[str] | None = None, recover:
         try:
             for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted) if wanted else None):
                 yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded)
-        except (McapError, ValueError) as exc:
-            if isinstance(exc, RecordingError):
-                raise
+        except RecordingError:
+            raise
+        except Exception as exc:  # a corrupt chunk: McapError, zstd's or struct's errors, a bad record
             raise RecordingError(f"recording {path}: unreadable past some point ({type(exc).__name__}): read it with --recover") from None
 
 
@@ -158,8 +157,10 @@ def read_metadata(path: str | Path, recover: bool = False) -> dict[str, dict[str
     with open(path, "rb") as f:
         if recover:
             return {rec.name: dict(rec.metadata) for rec in complete_records(f) if isinstance(rec, Metadata)}
-        reader = make_reader(f)
-        return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        except Exception as exc:  # a corrupt summary or metadata record
+            raise RecordingError(f"recording {path}: its metadata cannot be read ({type(exc).__name__}): read it with --recover") from None
 
 
 def recover(broken: Path, fixed: Path) -> tuple[int, int]:

@@ -79,6 +79,15 @@ class LaunchResult(SimResult):
     """The simulator's result, and the recorder's report when the run was recorded."""
 
     recording: str | None = None
+    recording_failed: bool = False
+    report: str | None = None
+
+    @property
+    def complete(self) -> bool:
+        return super().complete and not self.recording_failed
+
+    def faults(self) -> list[str]:
+        return super().faults() + (["the recording failed"] if self.recording_failed else [])
 
 
 def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: Path) -> list[str]:
@@ -119,6 +128,8 @@ class AgentProcesses:
                 self.robots[proc.pid] = robot
         except BaseException:
             self.terminate(own_exit=0.0)
+            os.close(self._lifeline)
+            self._lifeline = None
             raise
         finally:
             os.close(read_end)
@@ -202,11 +213,12 @@ class RecorderThread:
         return format_stats(self.sink, self.recorder.rejections)
 
 
-def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=None, agent_output=None) -> LaunchResult:
+def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=None, agent_output=None, finish=None) -> LaunchResult:
     """Run the whole swarm; returns the simulator's result. Agents are terminated at the end.
 
     progress(step, t, poses): after each step. on_agents(procs): once the agent processes are started.
     agent_output(robot) -> file object for that agent's stderr and stdout (default: inherited).
+    finish(result) -> text: writes the run's files while the output folder is still locked; kept in ``result.report``.
     """
     check_settings(s)
     with ExitStack() as stack:
@@ -225,20 +237,24 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
             stack.enter_context(session(ZenohOptions(mode="router", listen=tuple(listen))))
             sim_opts = ZenohOptions(mode="peer", connect=(endpoint,))
         sess = stack.enter_context(session(sim_opts))
+        sim_settings = SimulatorSettings(
+            scenario=s.scenario, controller=s.controller, swarm=s.swarm, clock=s.clock, tick_timeout=s.tick_timeout, wait_agents=s.wait_agents
+        )
+        # first the simulator: it refuses a swarm another simulator runs before anything is written or started
+        sim = stack.enter_context(Simulator(sess, sim_settings))
         recorder = stack.enter_context(RecorderThread(s, sess)) if s.record is not None else None
         commands = {robot: agent_command(s, robot, endpoint, scenario_file) for robot in s.scenario.robot_names()}
         agents = stack.enter_context(AgentProcesses(commands, agent_output))
         if on_agents is not None:
             on_agents(agents.procs)
-        sim_settings = SimulatorSettings(
-            scenario=s.scenario, controller=s.controller, swarm=s.swarm, clock=s.clock, tick_timeout=s.tick_timeout, wait_agents=s.wait_agents
-        )
-        sim = stack.enter_context(Simulator(sess, sim_settings))
         agents.watch(stop)
         result = sim.run(stop, on_step=progress, agents_gone=agents.all_exited)
         agents.terminate()  # before the recorder stops: the agents' last zero twists are still recorded
         recording = recorder.finish() if recorder is not None else None
-    return LaunchResult(**vars(result), recording=recording)
+        out = LaunchResult(**vars(result), recording=recording, recording_failed=recorder is not None and recorder.sink is None)
+        if finish is not None:
+            out.report = finish(out)
+    return out
 
 
 def run_manifest(s: LaunchSettings) -> dict[str, str]:

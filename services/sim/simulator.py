@@ -43,6 +43,7 @@ from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
 from services.config.scenario import Scenario
+from services.config.zenoh_config import connected
 
 log = logging.getLogger("swarm.simulator")
 
@@ -57,6 +58,7 @@ class SimulatorSettings:
     cmd_timeout: float = 0.5
     tick_timeout: float = 2.0
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
+    max_outage: float = 300.0  # [s] the longest the run waits for a lost route to come back
     speed: float = 1.0  # real-time factor (realtime clock only)
     block: int = 0
 
@@ -210,8 +212,7 @@ class Simulator:
 
     def connected(self) -> bool:
         """Does this session still reach a router or a peer (a route to the swarm)?"""
-        info = self.session.info
-        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+        return connected(self.session)
 
     def __enter__(self) -> "Simulator":
         k = self.keys
@@ -272,7 +273,8 @@ class Simulator:
             self._publish_poses()
         finally:
             if self.s.clock == "lockstep":
-                clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=steps, step=steps, dt=self.world.cfg.dt, stop=True)))
+                # numbered after the last step sent, so an early end does not look like lost ticks
+                clock.put(CODECS["clock"].encode(Tick(t=self.world.t, seq=done, step=done, dt=self.world.cfg.dt, stop=True)))
         times = np.arange(done + 1) * self.world.cfg.dt
         return SimResult(
             self.names,
@@ -324,6 +326,9 @@ class Simulator:
                 if outage_from is None:
                     outage_from = now
                     log.warning("step %d: this simulator has no route to the swarm (no router or peer): pausing", step)
+                if now - outage_from > self.s.max_outage:
+                    self.ended_early = f"no route to the swarm for {self.s.max_outage:g} s (max_outage)"
+                    break
                 deadline = now + self.s.wait_agents  # the wait counts from the route's return
             if now > deadline:
                 self.ended_early = f"no live agent for {self.s.wait_agents:g} s (--wait-agents)"
@@ -341,6 +346,8 @@ class Simulator:
         route_back: float | None = None
         while not stop.is_set():
             now = time.monotonic()
+            if self._agents_gone.is_set() or now - t0 > self.s.max_outage:
+                break  # nobody can come back, or the route has been gone too long: the agents are dropped
             if self.connected():
                 if route_back is None:
                     route_back = now
@@ -381,9 +388,10 @@ class Simulator:
 
     def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
         obs = self.world.sense(self.rng)
-        t_tick = self._send_tick(obs, step)
+        # who is expected is decided before the tick goes out: an agent whose token arrives meanwhile may have
+        # subscribed too late for this tick, and waiting for it would stall the step
         expected = self.alive_agents()
-        self._note_departures(step, expected)
+        t_tick = self._send_tick(obs, step)
         got: dict[str, tuple[float, float]] = {}
         deadline = time.monotonic() + self.s.tick_timeout
         while expected - got.keys() and not stop.is_set():
