@@ -364,3 +364,15 @@ def test_a_tick_resent_after_it_was_answered_asks_for_the_answer_again() -> None
     assert inbox.add_tick(tick(3)) is True  # the last tick answered, again: answer it again
     assert inbox.add_tick(tick(2)) is False  # an older one: not answered again
     assert inbox.ready() == [] and not inbox.waiting
+
+
+def test_a_tick_before_the_last_one_answered_is_a_new_run() -> None:
+    inbox = LockstepInbox()
+    o, r = inputs(7)
+    inbox.add_odom(o)
+    inbox.add_obs(r)
+    inbox.add_tick(tick(7))
+    inbox.ready()
+    assert inbox.is_restart(tick(0)) and inbox.is_restart(tick(6))
+    assert not inbox.is_restart(tick(7)) and not inbox.is_restart(tick(8))
+    assert not LockstepInbox().is_restart(tick(0))  # nothing answered yet: any first tick is fine

@@ -90,3 +90,12 @@ def test_a_sequence_number_far_ahead_is_a_jump_not_lost_messages() -> None:
         assert node._decode("clock", key, CODECS["clock"].encode(Tick(t=0.0, seq=seq, step=seq, dt=0.064))) is not None
     assert node.stats["seq_gaps"] == 1  # 1 -> 3: one message lost
     assert node.stats["seq_jumps"] == 1  # 3 -> 10**18: not 10**18 lost messages
+
+
+def test_recover_refuses_to_write_over_its_own_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "broken.mcap"
+    f.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)
+    before = f.read_bytes()
+    assert main(["record", "--recover", str(f), str(tmp_path / "." / "broken.mcap")]) == 2
+    assert "must be another file" in capsys.readouterr().err
+    assert f.read_bytes() == before
