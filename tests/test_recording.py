@@ -29,18 +29,9 @@ from services.record.replay import replay
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
+from waiting import wait_until_matched
 
 TF_TOPIC = "/tf"
-
-
-def wait_until_matched(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
-    """Block until a subscriber matching ``pub`` is known to its session: from then on, what it publishes is routed there."""
-    matched = threading.Event()
-    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
-    try:
-        assert matched.wait(timeout), f"no subscriber matched {pub.key_expr} within {timeout:g} s"
-    finally:
-        listener.undeclare()
 
 
 def wait_for_count(what: str, count, target: int, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]

@@ -25,6 +25,7 @@ from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
 from services.record.mcap_io import read_records
 from services.sim import launcher
+from waiting import wait_until_matched
 
 SWARM = [sys.executable, "-m", "services.cli"]
 REFUSE_WITHIN = 3.0  # [s] a run refused before it starts anything returns this fast
@@ -353,15 +354,6 @@ def test_a_read_only_place_is_refused(tmp_path: Path, procs, capsys, nothing_sta
 
 
 # ------------------------------------------------------------------ 5. bad recordings
-
-
-def wait_until_matched(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
-    matched = threading.Event()
-    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
-    try:
-        assert matched.wait(timeout), f"no subscriber matched {pub.key_expr} within {timeout:g} s"
-    finally:
-        listener.undeclare()
 
 
 def recovered_poses(path: Path) -> int:
