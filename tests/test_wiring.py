@@ -99,3 +99,12 @@ def test_recover_refuses_to_write_over_its_own_input(tmp_path: Path, capsys: pyt
     assert main(["record", "--recover", str(f), str(tmp_path / "." / "broken.mcap")]) == 2
     assert "must be another file" in capsys.readouterr().err
     assert f.read_bytes() == before
+
+
+def test_a_board_noise_from_the_command_line_replaces_the_files_matrix() -> None:
+    square = PROFILES["square"]  # the paper's measured covariance
+    scn = square.with_diagonal_noise(sigma_range=0.2)
+    n = scn.noise_model()
+    assert (n.sigma_range, n.sigma_bearing) == pytest.approx((0.2, square.noise.sigma_bearing))
+    assert np.asarray(n.covariance)[0, 1] == 0.0 and not scn.noise.measured
+    assert square.with_diagonal_noise().noise_model().sigma_range == pytest.approx(square.noise.sigma_range)

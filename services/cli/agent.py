@@ -40,8 +40,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import msgspec
-
     from agents.node import AgentNode
     from agents.settings import AgentSettings
     from schemas.keys import check_name
@@ -56,14 +54,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
     scn = load_scenario(args.scenario) if args.scenario else Scenario()
     if args.sigma_range is not None or args.sigma_bearing is not None:
-        noise = msgspec.structs.replace(
-            scn.noise,
-            sigma_range=args.sigma_range or scn.noise.sigma_range,
-            sigma_bearing=args.sigma_bearing or scn.noise.sigma_bearing,
-            covariance=None,
-            measured=False,
-        )
-        scn = msgspec.structs.replace(scn, noise=noise)
+        scn = scn.with_diagonal_noise(args.sigma_range, args.sigma_bearing)
     settings = AgentSettings.from_scenario(
         scn,
         args.robot,

@@ -122,6 +122,19 @@ class Scenario(_Base):
     def steps(self) -> int:
         return int(round(self.duration / self.world.dt))
 
+    def with_diagonal_noise(self, sigma_range: float | None = None, sigma_bearing: float | None = None) -> "Scenario":
+        """This scenario with a diagonal noise model: the given sigmas [m], [rad], the others kept
+        (a board's noise given on the command line replaces a file's covariance or measured matrix)."""
+        n = self.noise
+        noise = msgspec.structs.replace(
+            n,
+            sigma_range=n.sigma_range if sigma_range is None else sigma_range,
+            sigma_bearing=n.sigma_bearing if sigma_bearing is None else sigma_bearing,
+            covariance=None,
+            measured=False,
+        )
+        return msgspec.structs.replace(self, noise=noise)
+
     def noise_model(self) -> RangeBearingNoise:
         n = self.noise
         try:

@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
+from services.config.scenario import ScenarioError, decode_scenario
 from services.record.mcap_io import MANIFEST, read_metadata, read_records
 
 
@@ -37,13 +38,17 @@ def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
     robots, times, poses = poses_from_recording(path, recover)
     meta = read_metadata(path, recover=recover).get(MANIFEST, {})
     label = meta.get("controllers", "recorded")
+    try:  # the arena of the recorded scenario, if the recording says (a tracked run may not)
+        arena = decode_scenario(meta["scenario_toml"], f"{path} manifest").world.arena
+    except (KeyError, ScenarioError):
+        arena = float(np.ptp(poses[..., :2])) or 1.0
     rmse = pairwise_rmse(poses)
     out.mkdir(parents=True, exist_ok=True)
     write_rmse_csv(out / "rmse.csv", times, {label: rmse[None]})
     t_conv = time_below(rmse, times)
     conv = f"{t_conv:.2f} s" if np.isfinite(t_conv) else "never"
     plot_rmse(times, {label: rmse[None]}, out / "rmse.png", title=f"{path.name}: RMSE")
-    plot_trajectories({label: poses}, out / "trajectories.png", 3.0, title=f"{path.name}: paths")
+    plot_trajectories({label: poses}, out / "trajectories.png", arena, title=f"{path.name}: paths")
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["robots", "samples", "t_start", "t_end", "rmse_start", "rmse_end", "t_below_0.2m"])
