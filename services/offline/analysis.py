@@ -8,13 +8,57 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.core.geometry import wrap_angle
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from services.config.scenario import ScenarioError, decode_scenario
 from services.record.mcap_io import MANIFEST, read_metadata, read_records
 
 
-def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], NDArray, NDArray]:
-    """(robots, times (T,), poses (T, N, 3)) at the instants every robot's pose was recorded."""
+def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[NDArray, NDArray, int, float]:
+    """Every robot's poses at common instants: (times (T,) [s], poses (T, N, 3), instants left out, grid step [s]).
+
+    per[robot]: (T_i, 4) rows of (t [s], x [m], y [m], theta [rad]), sorted by t; the robots in the dict's order.
+    When every robot was recorded at the same instants (a simulated run) those instants are used as they are.
+    Otherwise (a tracker's or a mixed run's camera times) the poses are resampled on a grid of the median
+    frame period over the time all robots were seen: x and y linearly, theta along the shorter arc; an instant
+    that falls in a gap longer than ``max_gap`` (default 1.5 frame periods) of any robot is left out, not
+    interpolated across, and counted.
+    """
+    stamps = [frozenset(v[:, 0].tolist()) for v in per.values()]
+    if all(st == stamps[0] for st in stamps):
+        times = np.array(sorted(stamps[0]))
+        idx = [np.searchsorted(v[:, 0], times) for v in per.values()]
+        poses = np.stack([v[i, 1:] for v, i in zip(per.values(), idx)], axis=1)
+        step = float(np.median(np.diff(times))) if times.size > 1 else 0.0
+        return times, poses, 0, step
+    diffs = [np.diff(v[:, 0]) for v in per.values() if v.shape[0] > 1]
+    if not diffs:
+        raise ValueError("too few poses to align: each robot needs at least 2")
+    step = float(np.median([np.median(d) for d in diffs]))
+    if not step > 0:
+        raise ValueError("the poses' time stamps do not increase")
+    gap = 1.5 * step if max_gap is None else max_gap
+    t0 = max(float(v[0, 0]) for v in per.values())
+    t1 = min(float(v[-1, 0]) for v in per.values())
+    if t1 < t0:
+        raise ValueError("the robots' poses do not overlap in time (each robot was seen at a different time)")
+    grid = t0 + step * np.arange(int(np.floor((t1 - t0) / step + 1e-9)) + 1)
+    keep = np.ones(grid.shape, bool)
+    cols = []
+    for v in per.values():
+        t = v[:, 0]
+        right = np.clip(np.searchsorted(t, grid, side="left"), 1, t.size - 1) if t.size > 1 else np.zeros(grid.shape, int)
+        exact = np.isin(grid, t)
+        keep &= exact | (t[right] - t[right - 1] <= gap + 1e-12)
+        theta = wrap_angle(np.interp(grid, t, np.unwrap(v[:, 3])))
+        cols.append(np.stack([np.interp(grid, t, v[:, 1]), np.interp(grid, t, v[:, 2]), theta], axis=-1))
+    poses = np.stack(cols, axis=1)
+    return grid[keep], poses[keep], int((~keep).sum()), step
+
+
+def poses_from_recording(path: Path, recover: bool = False, notes: list[str] | None = None) -> tuple[list[str], NDArray, NDArray]:
+    """(robots, times (T,), poses (T, N, 3)): the recorded poses on common instants (:func:`align_poses`);
+    ``notes`` gets a line saying how they were aligned, when they had to be."""
     per: dict[str, dict[float, tuple[float, float, float]]] = {}
     for r in read_records(path, recover=recover):
         if not r.topic.endswith("/pose") or not r.schema.endswith("Pose"):
@@ -24,18 +68,28 @@ def poses_from_recording(path: Path, recover: bool = False) -> tuple[list[str], 
     if len(per) < 2:
         raise ValueError(f"{path}: needs the poses of at least 2 robots, found {len(per)}")
     robots = sorted(per, key=lambda n: (len(n), n))
-    common = sorted(set.intersection(*(set(v) for v in per.values())))
-    if not common:
-        raise ValueError(f"{path}: the robots' poses share no time stamp (tracker poses are not aligned yet)")
-    poses = np.array([[per[n][t] for n in robots] for t in common], dtype=float)
-    return robots, np.array(common), poses
+    rows = {n: np.array(sorted((t, *p) for t, p in per[n].items()), dtype=float) for n in robots}
+    try:
+        times, poses, dropped, step = align_poses(rows)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    if not len(times):
+        raise ValueError(f"{path}: no instant at which every robot's pose is known")
+    first = next(iter(rows.values()))
+    if notes is not None and not (len(times) == len(first) and np.array_equal(times, first[:, 0])):
+        notes.append(
+            f"poses at different instants per robot (camera times): resampled every {step:.3f} s"
+            + (f"; {dropped} instants inside gaps longer than {1.5 * step:.3f} s left out" if dropped else "")
+        )
+    return robots, times, poses
 
 
 def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
     from services.offline.plots import plot_rmse, plot_trajectories
     from services.offline.results import write_rmse_csv
 
-    robots, times, poses = poses_from_recording(path, recover)
+    notes: list[str] = []
+    robots, times, poses = poses_from_recording(path, recover, notes)
     meta = read_metadata(path, recover=recover).get(MANIFEST, {})
     label = meta.get("controllers", "recorded")
     try:  # the arena of the recorded scenario, if the recording says (a tracked run may not)
@@ -55,6 +109,7 @@ def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
         w.writerow([len(robots), len(times), f"{times[0]:.3f}", f"{times[-1]:.3f}", f"{rmse[0]:.6f}", f"{rmse[-1]:.6f}", conv])
     return (
         f"{path}: {len(robots)} robots ({', '.join(robots)}), {len(times)} pose samples from {times[0]:.2f} to {times[-1]:.2f} s\n"
-        f"RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below {CONVERGED_RMSE:g} m {'at ' + conv if np.isfinite(t_conv) else 'never'}\n"
+        + "".join(f"{n}\n" for n in notes)
+        + f"RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below {CONVERGED_RMSE:g} m {'at ' + conv if np.isfinite(t_conv) else 'never'}\n"
         f"wrote {out / 'rmse.csv'}, {out / 'summary.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}"
     )
