@@ -83,6 +83,7 @@ class AgentNode:
         self._last_twist: Twist | None = None
         self._simulator_seen = False
         self._simulator_gone_at: float | None = None
+        self._said_waiting = False
         self.orphaned = False
 
     @property
@@ -241,7 +242,6 @@ class AgentNode:
     def _run_lockstep(self, stop: threading.Event) -> None:
         inbox = self.inbox
         started = time.monotonic()
-        self._said_waiting = False
         while not stop.is_set() and self._supervise(started):
             try:
                 # sleep until the next tick; while one waits for its inputs, look at the rings again soon

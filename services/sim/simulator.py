@@ -54,7 +54,6 @@ class SimulatorSettings:
     controller: str = "bayesian"  # selects the sensing-noise stream (agents.core.seeding)
     swarm: str = "demo"
     clock: str = "lockstep"
-    duration: float | None = None
     cmd_timeout: float = 0.5
     tick_timeout: float = 2.0
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
@@ -131,6 +130,7 @@ class Simulator:
         self.outages: list[dict[str, float]] = []
         self.ended_early: str | None = None
         self._seen: set[str] = set()  # agents alive at the previous step
+        self._latest: dict[str, tuple[float, float, float]] = {}  # realtime: robot -> (u, omega, arrival time)
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
@@ -245,7 +245,7 @@ class Simulator:
         agents ends at once instead of after ``wait_agents``."""
         self._agents_gone = agents_gone or threading.Event()
         clock = self._clock
-        steps = int(round((self.s.duration or self.s.scenario.duration) / self.world.cfg.dt))
+        steps = self.s.scenario.steps
         poses = np.empty((steps + 1, len(self.names), 3))
         poses[0] = self.world.pose[0]
         t_start = time.monotonic()
@@ -440,8 +440,6 @@ class Simulator:
         delay = target - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        if not hasattr(self, "_latest"):
-            self._latest: dict[str, tuple[float, float, float]] = {}
         while True:
             try:
                 key, payload, at = self.cmds.get_nowait()
