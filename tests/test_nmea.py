@@ -21,9 +21,8 @@ from services.real.nmea import (
     subscribe_command,
 )
 
-CAPTURE = Path("/work/shared/data/swistrack/swistrackplus-2009-04-16.nmea")
+CAPTURE = Path(__file__).resolve().parents[2] / "shared" / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"  # ../shared beside the clone
 STOP = b"$STEP_STOP*55\r\n"
-pytestmark = pytest.mark.skipif(not CAPTURE.exists(), reason="the SwisTrack capture is not in /work/shared")
 
 
 def capture() -> bytes:

@@ -68,10 +68,16 @@ def twist_to_wheels(
     When a wheel would exceed ``max_speed`` [m/s] both are scaled by the same factor, which keeps the
     path's curvature: the same limit the simulator applies (:class:`agents.core.kinematics.Saturation`).
     """
+    left, right = wheel_speeds(u, omega, axle, max_speed)
+    scale = 1000.0 * units_per_mms  # m/s -> mm/s -> motor units
+    return int(round(left * scale)), int(round(right * scale))
+
+
+def wheel_speeds(u: float, omega: float, axle: float = KHEPERA3_AXLE, max_speed: float = KHEPERA3_MAX_WHEEL_SPEED) -> tuple[float, float]:
+    """(u [m/s], omega [rad/s]) -> (left, right) wheel speeds [m/s], limited as :func:`twist_to_wheels` says."""
     su, sw = Saturation(mode="wheels", max_speed=max_speed, axle=axle).apply(u, omega)
     half = 0.5 * axle * float(sw)
-    scale = 1000.0 * units_per_mms  # m/s -> mm/s -> motor units
-    return int(round((float(su) - half) * scale)), int(round((float(su) + half) * scale))
+    return float(su) - half, float(su) + half
 
 
 def encoder_delta(previous: int, current: int) -> int:
