@@ -7,7 +7,9 @@ mapping lives here only):
 - ``(block, 0)``: initial poses and observation phases (shared by all controllers);
 - ``(block, 1 + c, 0)``: the world's sensing noise and drops;
 - ``(block, 1 + c, 1)``: the agents' filters, when all agents of a block are one batch (Monte Carlo);
-- ``(block, 1 + c, 1, i)``: robot i's own agent, when each agent is its own process (or batch of one).
+- ``(block, 1 + c, 1, i)``: robot i's own agent, when each agent is its own process (or batch of one);
+- ``(SENSING_KEY,)``: virtual range-and-bearing sensing of real and mixed swarms (``swarm sense``: phases,
+  noise and drops), a real-time service outside any Monte Carlo block.
 
 A lockstep run over the bus (simulator + one process per agent) and the in-process run with
 per-agent streams therefore draw exactly the same numbers.
@@ -30,6 +32,14 @@ def _stream(controller: str) -> int:
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
     return 1 + CONTROLLERS.index(controller)
+
+
+SENSING_KEY = 2**31  # a block number no experiment reaches
+
+
+def sensing_generator(seed: int) -> np.random.Generator:
+    """The stream of ``swarm sense`` (virtual range-and-bearing sensing)."""
+    return generator(seed, SENSING_KEY)
 
 
 def world_generators(seed: int, block: int, controller: str) -> tuple[np.random.Generator, np.random.Generator]:

@@ -34,6 +34,7 @@ COMMANDS = (
     "analyze",
     "refilter",
     "tracker",
+    "sense",
     "gateway",
     "fake_swistrack",
     "fake_khepera",

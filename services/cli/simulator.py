@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_log_level, add_scenario_arguments, add_swarm_argument, nonneg_float, one_controller, positive_float, resolve_scenario
+from .common import CLIError, add_log_level, add_scenario_arguments, add_swarm_argument, nonneg_float, one_controller, positive_float, resolve_scenario
 
 NAME = "simulator"
 HELP = "run the simulator service: poses, readings and odometry out, twists in"
@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", type=one_controller, help="selects the sensing-noise stream of the seed (default: the scenario's first)")
     add_swarm_argument(p)
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
+    p.add_argument("--sensing", choices=("on", "off"), default="on",
+                   help="off (with --realtime): publish poses and odometry only; swarm sense makes every reading (mixed swarms)")  # fmt: skip
     p.add_argument("--speed", type=positive_float, default=S.speed, help=f"real-time factor (default {S.speed:g})")
     p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")
     p.add_argument("--tick-timeout", type=positive_float, default=S.tick_timeout, help=f"lockstep: longest wait for the agents' twists [s] (default {S.tick_timeout:g})")
@@ -42,7 +44,10 @@ def run(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     scn = resolve_scenario(args)
+    if args.sensing == "off" and not args.realtime:
+        raise CLIError("--sensing off needs --realtime: in lockstep every tick carries its robot's readings")
     settings = SimulatorSettings(
+        sensing=args.sensing == "on",
         scenario=scn,
         controller=scn.controllers[0],
         swarm=args.swarm,

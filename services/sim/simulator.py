@@ -58,6 +58,11 @@ class SimulatorSettings:
     tick_timeout: float = 2.0
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
     max_outage: float = 300.0  # [s] the longest the run waits for a lost route to come back
+    sensing: bool = True  # False (real time only): no readings; `swarm sense` makes them from the poses (mixed swarms)
+
+    def __post_init__(self) -> None:
+        if not self.sensing and self.clock == "lockstep":
+            raise ValueError("sensing off needs the real-time clock: in lockstep every tick carries its robot's readings")
     speed: float = 1.0  # real-time factor (realtime clock only)
     block: int = 0
 
@@ -184,7 +189,8 @@ class Simulator:
             u, om = self.applied[i]
             odom = Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)
             k_odom.put(CODECS["odom"].encode(odom))
-            k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
+            if self.s.sensing:
+                k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
             self._publish_pose(i, name)
 
     def _publish_pose(self, i: int, name: str) -> None:

@@ -1,0 +1,142 @@
+"""``swarm sense``: virtual range-and-bearing sensing from the robots' poses, simulated and tracked alike.
+
+What lets a real robot and a simulated one observe each other: every robot's ``pose`` (from the
+simulator or the SwisTrack tracker) in, each robot's ``obs`` out, drawn with the scenario's noise
+model, observation rate, maximum range, drop probability and graph through the same core functions
+the simulator uses (:func:`agents.core.range_bearing.range_bearing`, :meth:`RangeBearingNoise.observe`).
+
+:class:`VirtualSensing` is sans-IO (poses and times in, readings out); :class:`SensingService` is the
+adapter. Each (observer, neighbour) pair is observed every ``1 / obs_rate`` seconds of wall time with
+a random phase; a pair is skipped (counted) when either pose is older than ``max_pose_age``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from agents.core.range_bearing import RangeBearingNoise, range_bearing
+from schemas.codec import CODECS, Rejections
+from schemas.keys import Keys
+from schemas.messages import Pose, RangeBearing, Reading
+
+log = logging.getLogger("swarm.sense")
+COUNTERS = ("poses", "readings", "out_of_range", "dropped", "stale_poses", "messages")
+
+
+@dataclass
+class SensingSettings:
+    robots: list[str]
+    neighbors: dict[str, list[str]]  # observer -> the robots it observes (the graph)
+    noise: RangeBearingNoise
+    obs_rate: float = 0.5  # [Hz] per pair
+    max_range: float = float("inf")  # [m]
+    drop_prob: float = 0.0
+    max_pose_age: float = 0.3  # [s]
+    swarm: str = "demo"
+    period: float = 0.02  # [s] how often the service looks for due readings
+    status_every: float = 10.0  # [s]
+    seed: int = 0
+
+
+class VirtualSensing:
+    """Due readings of every observer from the latest poses; ``stats`` counts what was made and what was not."""
+
+    def __init__(self, s: SensingSettings, rng: np.random.Generator, now: float) -> None:
+        self.s = s
+        self.rng = rng
+        self.poses: dict[str, tuple[float, float, float, float]] = {}  # robot -> (x, y, theta, received at)
+        self.pairs = [(i, j) for i in s.robots for j in s.neighbors.get(i, []) if j != i]
+        period = 1.0 / s.obs_rate
+        self.due = {pair: now + float(rng.uniform(0.0, period)) for pair in self.pairs}
+        self.stats = {k: 0 for k in COUNTERS}
+
+    def update(self, robot: str, x: float, y: float, theta: float, now: float) -> None:
+        self.poses[robot] = (x, y, theta, now)
+        self.stats["poses"] += 1
+
+    def readings(self, now: float) -> dict[str, list[Reading]]:
+        """The readings due at ``now`` [s], per observer (pairs whose time has come are rescheduled)."""
+        period = 1.0 / self.s.obs_rate
+        due = [pair for pair in self.pairs if self.due[pair] <= now]
+        out: dict[str, list[Reading]] = {}
+        fresh = []
+        for pair in due:
+            self.due[pair] += period * max(1.0, np.ceil((now - self.due[pair]) / period))  # no burst after a pause
+            a, b = self.poses.get(pair[0]), self.poses.get(pair[1])
+            if a is None or b is None or now - a[3] > self.s.max_pose_age or now - b[3] > self.s.max_pose_age:
+                self.stats["stale_poses"] += 1
+                continue
+            fresh.append((pair, a, b))
+        if not fresh:
+            return out
+        pi = np.array([a[:3] for _, a, _ in fresh])
+        pj = np.array([b[:3] for _, _, b in fresh])
+        e, alpha = range_bearing(pi, pj)
+        z = self.s.noise.observe(e, alpha, self.rng)
+        keep = e <= self.s.max_range
+        self.stats["out_of_range"] += int((~keep).sum())
+        if self.s.drop_prob > 0:
+            dropped = self.rng.random(e.shape) < self.s.drop_prob
+            self.stats["dropped"] += int((dropped & keep).sum())
+            keep &= ~dropped
+        for k, ((i, j), _, _) in enumerate(fresh):
+            if keep[k]:
+                out.setdefault(i, []).append(Reading(neighbor=j, t=now, range=float(z[k, 0]), bearing=float(z[k, 1])))
+                self.stats["readings"] += 1
+        return out
+
+
+@dataclass
+class SensingService:
+    session: zenoh.Session
+    s: SensingSettings
+    rejections: Rejections = field(default_factory=Rejections)
+
+    def run(self, stop: threading.Event) -> dict[str, int]:
+        from agents.core.seeding import sensing_generator
+
+        keys = Keys(self.s.swarm)
+        t0 = time.time()
+        core = VirtualSensing(self.s, sensing_generator(self.s.seed), t0)
+        lock = threading.Lock()
+        known = set(self.s.robots)
+
+        def on_pose(sample: zenoh.Sample) -> None:
+            try:
+                robot, _ = keys.parse(str(sample.key_expr))
+            except ValueError:
+                return
+            if robot not in known:
+                return
+            pose = CODECS["pose"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=robot)
+            if isinstance(pose, Pose):
+                with lock:
+                    core.update(robot, pose.x, pose.y, pose.theta, time.time())
+
+        seq: dict[str, int] = {}
+        with ExitStack() as stack:
+            pubs = {r: stack.enter_context(self.session.declare_publisher(keys.obs(r), congestion_control=zenoh.CongestionControl.BLOCK)) for r in self.s.robots}
+            stack.enter_context(self.session.declare_subscriber(keys.every("pose"), on_pose))
+            next_status = time.monotonic() + self.s.status_every
+            while not stop.wait(self.s.period):
+                now = time.time()
+                with lock:
+                    due = core.readings(now)
+                for robot, readings in due.items():
+                    n = seq.get(robot, 0)
+                    seq[robot] = n + 1
+                    pubs[robot].put(CODECS["obs"].encode(RangeBearing(robot=robot, t=now, seq=n, readings=readings)))
+                    core.stats["messages"] += 1
+                if time.monotonic() >= next_status:
+                    next_status = time.monotonic() + self.s.status_every
+                    log.info("sense status: %s", core.stats)
+        counters = {**core.stats, "rejected_poses": self.rejections.total}
+        log.info("sense final: %s", counters)
+        return counters
