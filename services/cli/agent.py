@@ -7,7 +7,7 @@ import argparse
 from agents.core.agent_step import CONTROLLERS
 from agents.core.kinematics import DEFAULT_DT
 
-from .common import CLIError, add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float
+from .common import add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float, robot_name
 
 NAME = "agent"
 HELP = "run one robot's agent: Bayes filter + control law on its own Zenoh keys"
@@ -22,7 +22,7 @@ DESCRIPTION = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
 
-    p.add_argument("--robot", required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
+    p.add_argument("--robot", type=robot_name, required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
     add_swarm_argument(p)
     p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
     p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
@@ -42,16 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from agents.node import AgentNode
     from agents.settings import AgentSettings
-    from schemas.keys import check_name
     from services.config.runtime import EXIT_INCOMPLETE, die_with_parent, parent_fd_from_env, session, setup_logging, stop_on_signals
     from services.config.scenario import Scenario, load_scenario
     from services.config.zenoh_config import options_from_args
 
     setup_logging(args.log_level)
-    try:
-        check_name(args.robot, "robot")
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
     scn = load_scenario(args.scenario) if args.scenario else Scenario()
     if args.sigma_range is not None or args.sigma_bearing is not None:
         scn = scn.with_diagonal_noise(args.sigma_range, args.sigma_bearing)

@@ -61,6 +61,16 @@ positive_float = number(float, lambda v: v > 0 and bool(np.isfinite(v)), "a posi
 nonneg_float = number(float, lambda v: v >= 0 and bool(np.isfinite(v)), "a number >= 0")
 
 
+def robot_name(text: str) -> str:
+    """An argparse type: a robot name that is safe inside a key (letters, digits, _ and -)."""
+    from schemas.keys import check_name
+
+    try:
+        return check_name(text, "robot")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def swarm_name(text: str) -> str:
     """An argparse type: a swarm name that is safe inside a key (letters, digits, _ and -)."""
     from schemas.keys import check_name

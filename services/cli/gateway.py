@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CLIError, add_log_level, add_swarm_argument, positive_float
+from .common import add_log_level, add_swarm_argument, positive_float, robot_name
 from .tracker import endpoint
 
 NAME = "gateway"
@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
     from services.real.khepera import UNITS_PER_MMS, UNITS_PER_MMS_FIRMWARE3
 
-    p.add_argument("--robot", required=True, help="the robot's bus name, e.g. r0")
+    p.add_argument("--robot", type=robot_name, required=True, help="the robot's bus name, e.g. r0")
     p.add_argument("--khepera", type=endpoint, required=True, metavar="HOST:PORT", help="the robot's serial line over TCP")
     p.add_argument("--axle", type=positive_float, default=KHEPERA3_AXLE, help=f"wheel base [m] (default {KHEPERA3_AXLE})")
     p.add_argument("--units-per-mms", type=positive_float, default=UNITS_PER_MMS,
@@ -40,17 +40,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from schemas.keys import check_name
     from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
     from services.real.gateway import Gateway, GatewaySettings
     from services.real.khepera import UNITS_PER_MMS_FIRMWARE3
 
     setup_logging(args.log_level)
-    try:
-        check_name(args.robot, "robot")
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
     host, port = args.khepera
     settings = GatewaySettings(
         robot=args.robot,

@@ -27,9 +27,9 @@ from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from schemas.messages import Odometry
 from services.real.khepera import UNITS_PER_MMS, Reply, ReplyParser, encoder_delta, read_encoders, set_speeds, wheel_speeds, wheels_to_twist
+from services.real.reconnect import connections
 
 log = logging.getLogger("swarm.gateway")
-BACKOFF_START, BACKOFF_MAX = 0.2, 5.0  # [s]
 REPLY_TIMEOUT = 0.2  # [s] the longest wait for one reply
 COUNTERS = ("periods", "twists", "speed_commands", "odometry", "deadman_stops", "missing_replies", "reconnects")
 
@@ -121,40 +121,22 @@ class Gateway:
         return round(self.s.left_sign * wheels[0] * k), round(self.s.right_sign * wheels[1] * k)
 
     def run(self, stop: threading.Event) -> dict[str, int]:
-        backoff = BACKOFF_START
-        first = True
         with ExitStack() as stack:
             odom_pub = stack.enter_context(self.session.declare_publisher(self.keys.odom(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
             stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self._on_cmd))
             stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.s.robot, "gateway")))
-            while not stop.is_set():
+            for conn in connections(self.s.host, self.s.port, f"{self.s.robot}: khepera", stop, self.stats):
+                link = _Link(conn)
                 try:
-                    conn = socket.create_connection((self.s.host, self.s.port), timeout=2.0)
+                    self._drive(link, odom_pub, stop)
                 except OSError as exc:
-                    log.warning("khepera %s:%d: %s; retrying in %.1f s", self.s.host, self.s.port, exc.strerror or exc, backoff)
-                    if stop.wait(backoff):
-                        break
-                    backoff = min(2 * backoff, BACKOFF_MAX)
-                    continue
-                if not first:
-                    self.stats["reconnects"] += 1
-                first = False
-                backoff = BACKOFF_START
-                log.info("%s: connected to khepera %s:%d", self.s.robot, self.s.host, self.s.port)
-                with conn:
-                    link = _Link(conn)
+                    log.warning("%s: khepera link lost: %s", self.s.robot, exc)
+                finally:
+                    self.malformed += sum(v for k, v in link.parser.stats.items() if k != "replies")
                     try:
-                        self._drive(link, odom_pub, stop)
-                    except OSError as exc:
-                        log.warning("%s: khepera link lost: %s", self.s.robot, exc)
-                    finally:
-                        self.malformed += sum(v for k, v in link.parser.stats.items() if k != "replies")
-                        try:
-                            conn.sendall(set_speeds(0, 0))  # whatever ended the loop, the wheels stop
-                        except OSError:
-                            pass
-                if not stop.is_set() and stop.wait(backoff):
-                    break
+                        conn.sendall(set_speeds(0, 0))  # whatever ended the loop, the wheels stop
+                    except OSError:
+                        pass
         counters = {**self.stats, "malformed_replies": self.malformed, "rejected_twists": self.rejections.total}
         log.info("%s: gateway final: %s", self.s.robot, counters)
         return counters

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-import socket
 import threading
 import time
 from contextlib import ExitStack
@@ -33,9 +32,9 @@ from schemas.codec import CODECS
 from schemas.keys import Keys, check_name
 from schemas.messages import Pose
 from services.real.nmea import Frame, NmeaParser, subscribe_command
+from services.real.reconnect import connections
 
 log = logging.getLogger("swarm.tracker")
-BACKOFF_START, BACKOFF_MAX = 0.2, 5.0  # [s] reconnection delays: doubling from the first to the last
 RECV_TIMEOUT = 0.2  # [s] a blocking read looks at the stop event this often
 COUNTERS = ("frames", "poses", "unknown_ids", "unassociated", "lost_robots", "reconnects")
 
@@ -176,51 +175,32 @@ class Tracker:
 
     def run(self, stop: threading.Event) -> dict[str, int]:
         """Until ``stop``: connect (and reconnect with backoff), parse, publish; returns the counters."""
-        backoff = BACKOFF_START
         next_status = time.monotonic() + self.s.status_every
         with ExitStack() as stack:
-            first = True
-            while not stop.is_set():
+            for conn in connections(self.s.host, self.s.port, "swistrack", stop, self.stats):
+                conn.settimeout(RECV_TIMEOUT)
                 try:
-                    conn = socket.create_connection((self.s.host, self.s.port), timeout=2.0)
+                    conn.sendall(subscribe_command())
+                    while not stop.is_set():
+                        try:
+                            data = conn.recv(65536)
+                        except TimeoutError:
+                            data = None
+                        if data == b"":
+                            log.warning("swistrack %s:%d closed the connection", self.s.host, self.s.port)
+                            break
+                        if data:
+                            now = time.time()  # the wall time the frames' STEP_STOP arrived
+                            for frame in self.parser.feed(data):
+                                # frames that arrived in one read would share a stamp: keep each frame's own
+                                self._t = max(now, self._t + 1e-6)
+                                self._publish(stack, frame, self._t)
+                        if time.monotonic() >= next_status:
+                            next_status = time.monotonic() + self.s.status_every
+                            log.info("tracker status: %s", self.counters())
                 except OSError as exc:
-                    log.warning("swistrack %s:%d: %s; retrying in %.1f s", self.s.host, self.s.port, exc.strerror or exc, backoff)
-                    if stop.wait(backoff):
-                        break
-                    backoff = min(2 * backoff, BACKOFF_MAX)
-                    continue
-                if not first:
-                    self.stats["reconnects"] += 1
-                first = False
-                log.info("connected to swistrack %s:%d", self.s.host, self.s.port)
-                with conn:
-                    conn.settimeout(RECV_TIMEOUT)
-                    try:
-                        conn.sendall(subscribe_command())
-                        while not stop.is_set():
-                            try:
-                                data = conn.recv(65536)
-                            except TimeoutError:
-                                data = None
-                            if data == b"":
-                                log.warning("swistrack %s:%d closed the connection", self.s.host, self.s.port)
-                                break
-                            if data:
-                                backoff = BACKOFF_START  # data flows: the next outage starts from a short delay
-                                now = time.time()  # the wall time the frames' STEP_STOP arrived
-                                for frame in self.parser.feed(data):
-                                    # frames that arrived in one read would share a stamp: keep each frame's own
-                                    self._t = max(now, self._t + 1e-6)
-                                    self._publish(stack, frame, self._t)
-                            if time.monotonic() >= next_status:
-                                next_status = time.monotonic() + self.s.status_every
-                                log.info("tracker status: %s", self.counters())
-                    except OSError as exc:
-                        log.warning("swistrack %s:%d: %s", self.s.host, self.s.port, exc.strerror or exc)
+                    log.warning("swistrack %s:%d: %s", self.s.host, self.s.port, exc.strerror or exc)
                 self.parser.reset()  # a frame cut off by the disconnect is discarded, never half-published
-                if not stop.is_set() and stop.wait(backoff):
-                    break
-                backoff = min(2 * backoff, BACKOFF_MAX)
         counters = self.counters()
         log.info("tracker final: %s", counters)
         return counters
