@@ -58,22 +58,21 @@ def run(args: argparse.Namespace) -> int:
     from services.offline.experiment import format_summary, run_experiment, write_outputs
 
     out = writable_dir(Path(args.out or f"out/{scn.name}"))
-    lock = OutputLock(out).__enter__()  # held until the process ends: no other run writes this folder meanwhile
-    del lock
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM ends it as Ctrl-C does: status 130
-    print(
-        f"{scn.name}: {scn.runs} runs x {', '.join(scn.controllers)}; {scn.world.robots} robots, "
-        f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",
-        flush=True,
-    )
-    bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
-    try:
-        res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
-    except ValueError as exc:
-        bar.close()
-        raise CLIError(str(exc)) from None
-    bar.close()
-    written = write_outputs(res, out, trajectories=args.trajectories)
+    with OutputLock(out):  # no other run writes this folder while this one computes and writes it
+        print(
+            f"{scn.name}: {scn.runs} runs x {', '.join(scn.controllers)}; {scn.world.robots} robots, "
+            f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",
+            flush=True,
+        )
+        bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
+        try:
+            res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        finally:
+            bar.close()
+        written = write_outputs(res, out, trajectories=args.trajectories)
     print(format_summary(res.summary()))
     updates = res.particle_updates()
     rate = f", {updates / res.wall_seconds / 1e6:.1f} M particle updates/s" if updates else ""
