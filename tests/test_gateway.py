@@ -115,7 +115,8 @@ def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # typ
             gw_stop.set()
             gw_thread.join(timeout=10)
             assert not gw_thread.is_alive()
-            assert fake2.speeds == (0, 0)
+            # the fake reads its socket on its own thread: the gateway's last line may still be in flight
+            wait_for(lambda: fake2.speeds == (0, 0), 2.0, "zero speeds after the gateway stopped")
     finally:
         gw_stop.set()
         gw_thread.join(timeout=10) if gw_thread.is_alive() else None
