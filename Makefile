@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/reproduction.py
 	$(BIN)/python bench/bus.py
 	$(BIN)/python bench/recorder.py
+	$(BIN)/python bench/real.py
 
 clean:
 	rm -rf $(VENV) out

@@ -71,7 +71,7 @@ class AgentNode:
         self.robot = s.robot
         self.rejections = Rejections()
         self.stats = s.stats
-        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow", "answers_repeated"):
+        for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow", "answers_repeated", "stale_stops", "stale_restarts", "stopped_steps"):
             self.stats.setdefault(k, 0)
         obs_key = self.keys.obs(self.robot)
         self.neighbors = Neighbors(
@@ -85,6 +85,7 @@ class AgentNode:
         self._simulator_gone_at: float | None = None
         self._said_waiting = False
         self.orphaned = False
+        self._moving: bool | None = None  # stop-and-go: None until a neighbour estimate first drives the robot
 
     @property
     def core(self):
@@ -128,10 +129,24 @@ class AgentNode:
         want_belief = self.s.belief_every > 0 and self.stats["steps"] % self.s.belief_every == 0
         out = self.core.step(t, pose, obs, self.s.generator, want_belief=want_belief and self.core.n_slots > 0)
         self.stats["steps"] += 1
+        self._count_stop_and_go(int(out.active[0]) > 0)
         twist = self._publish_twist(t, float(out.u[0]), float(out.omega[0]), tick)
         if out.belief is not None:
             self._publish_belief(t, out.belief)
         return twist
+
+    def _count_stop_and_go(self, active: bool) -> None:
+        """Stop-and-go as it happens: a robot that had estimates and now has none fresh enough stands
+        still (``stale_stops`` once per stop, ``stopped_steps`` per step) until a reading restarts it."""
+        if active:
+            if self._moving is False:
+                self.stats["stale_restarts"] += 1
+            self._moving = True
+        elif self._moving is not None:  # before the first estimate the robot has not stopped: it never started
+            if self._moving:
+                self.stats["stale_stops"] += 1
+            self._moving = False
+            self.stats["stopped_steps"] += 1
 
     def _publish_twist(self, t: float, u: float, omega: float, tick: int | None) -> Twist:
         twist = Twist(robot=self.robot, t=t, seq=self.seq["cmd_vel"], u=u, omega=omega, tick=tick)
@@ -209,7 +224,8 @@ class AgentNode:
         st = self.stats
         log.info(
             "%s: %s periods %d, steps %d, readings %d, rejected %s, missed periods %d, seq gaps %d, "
-            "skipped ticks %d, dropped inputs %d, readings without odometry %d",
+            "skipped ticks %d, dropped inputs %d, readings without odometry %d, stale stops %d, restarts %d, stopped steps %d, "
+            "stale odometry stops %d",
             self.robot,
             "final" if final else "status",
             st["periods"],
@@ -221,6 +237,10 @@ class AgentNode:
             st["skipped_ticks"],
             st["dropped_inputs"],
             st["readings_without_odom"],
+            st["stale_stops"],
+            st["stale_restarts"],
+            st["stopped_steps"],
+            st["stale_odom_stops"],
         )
 
     def _supervise(self, started: float) -> bool:

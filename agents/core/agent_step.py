@@ -97,11 +97,14 @@ def control(cfg: AgentConfig, m: Moments, formation_distance: NDArray | None = N
 
 @dataclass
 class AgentOutput:
-    """u: (A,) forward speed [m/s]; omega: (A,) turn rate [rad/s]; belief: summary or None."""
+    """u: (A,) forward speed [m/s]; omega: (A,) turn rate [rad/s]; belief: summary or None;
+    active: (A,) how many neighbour slots the control law used (0: every estimate missing or stale,
+    so the robot stands still: stop-and-go)."""
 
     u: NDArray
     omega: NDArray
     belief: BeliefSummary | None
+    active: NDArray
 
 
 class AgentCore:
@@ -189,4 +192,4 @@ class AgentCore:
         if want_belief:
             belief = self.estimator.summary(self.state, odom, t)
             belief.valid &= self.slot_valid
-        return AgentOutput(u=u, omega=omega, belief=belief)
+        return AgentOutput(u=u, omega=omega, belief=belief, active=m.valid.sum(axis=1))

@@ -26,6 +26,7 @@ from .common import CLIError
 # in the order `swarm --help` lists them
 COMMANDS = (
     "sim",
+    "lab",
     "agent",
     "simulator",
     "router",
@@ -38,6 +39,7 @@ COMMANDS = (
     "gateway",
     "fake_swistrack",
     "fake_khepera",
+    "fake_lab",
     "experiment",
     "check_condition",
     "schema",

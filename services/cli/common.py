@@ -91,6 +91,63 @@ def key_expression(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+# --- endpoints, identities and places: the real-robot commands' argument types
+
+
+def endpoint(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not sep or not host or not 0 < number < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, number
+
+
+def id_map(text: str) -> dict[int, str]:
+    out: dict[int, str] = {}
+    for item in text.split(","):
+        key, sep, robot = item.strip().partition("=")
+        try:
+            out[int(key)] = robot
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}") from None
+        if not sep or not robot:
+            raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}")
+    return out
+
+
+def xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    return x, y
+
+
+def robot_at(text: str) -> tuple[str, tuple[float, float]]:
+    robot, sep, pos = text.partition("=")
+    if not sep or not robot:
+        raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y, got {text!r}")
+    return robot, xy(pos)
+
+
+def pose3(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, th = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,THETA, got {text!r}") from None
+    return x, y, th
+
+
+def robot_pose(text: str) -> tuple[str, tuple[float, float, float]]:
+    robot, sep, pose = text.partition("=")
+    if not sep or not robot:
+        raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y,THETA, got {text!r}")
+    return robot_name(robot), pose3(pose)
+
+
 def add_swarm_argument(p: argparse.ArgumentParser, default: str | None = "demo", help: str | None = None) -> None:
     p.add_argument("--swarm", type=swarm_name, default=default, metavar="NAME", help=help or f"swarm name in the keys (default {default})")
 

@@ -4,25 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_log_level, nonneg_int
+from .common import add_log_level, nonneg_int, pose3
 
 NAME = "fake-khepera"
 HELP = "a fake Khepera III on a TCP port (answers D E R I N B; moves and counts encoder ticks)"
 DESCRIPTION = "One client at a time, as a serial line; the robot integrates its wheel motion and counts encoder ticks."
 
 
-def _pose(text: str) -> tuple[float, float, float]:
-    try:
-        x, y, th = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y,THETA, got {text!r}") from None
-    return x, y, th
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=nonneg_int, default=0, help="0 picks a free one (printed)")
-    p.add_argument("--pose", type=_pose, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="true starting pose [m, m, rad]")
+    p.add_argument("--pose", type=pose3, default=(0.0, 0.0, 0.0), metavar="X,Y,THETA", help="true starting pose [m, m, rad]")
     add_log_level(p, "info")
 
 

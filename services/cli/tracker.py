@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CLIError, add_log_level, add_swarm_argument, positive_float, positive_int
+from .common import CLIError, add_log_level, add_swarm_argument, endpoint, id_map, positive_float, positive_int, robot_at, xy
 
 NAME = "tracker"
 HELP = "attach a SwisTrack tracker: its blobs become the robots' poses (source tracker)"
@@ -14,45 +14,6 @@ DESCRIPTION = (
     "(0.2 s doubling to 5 s). Bad checksums, malformed and over-long lines, unknown ids, unassociated blobs and lost "
     "robots are counted; the counters are printed every 10 s and at exit."
 )
-
-
-def endpoint(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    try:
-        number = int(port)
-    except ValueError:
-        number = -1
-    if not sep or not host or not 0 < number < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, number
-
-
-def id_map(text: str) -> dict[int, str]:
-    out: dict[int, str] = {}
-    for item in text.split(","):
-        key, sep, robot = item.strip().partition("=")
-        try:
-            out[int(key)] = robot
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}") from None
-        if not sep or not robot:
-            raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}")
-    return out
-
-
-def xy(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
-    return x, y
-
-
-def robot_at(text: str) -> tuple[str, tuple[float, float]]:
-    robot, sep, pos = text.partition("=")
-    if not sep or not robot:
-        raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y, got {text!r}")
-    return robot, xy(pos)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

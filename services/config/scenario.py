@@ -21,6 +21,7 @@ from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL
 from agents.core.range_bearing import PAPER_MEASURED_COVARIANCE, RangeBearingNoise
 from agents.core.resampling import SCHEMES
 from agents.core.seeding import robot_index_from_name
+from schemas.keys import check_name
 from agents.core.world import WorldConfig
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
@@ -68,6 +69,8 @@ class WorldSection(_Base):
     graph_range: Positive | None = None
     edges: list[tuple[int, int]] | None = None
     initial_poses: list[tuple[float, float, float]] | None = None
+    # the robots' bus names, in the order of initial_poses and edges (default r0, r1, ...): a lab names its robots
+    names: list[str] | None = None
 
 
 class NoiseSection(_Base):
@@ -115,7 +118,9 @@ class Scenario(_Base):
     # --- derived configuration for the core -------------------------------------------------
 
     def robot_names(self) -> list[str]:
-        """Bus names of the simulated robots: r0, r1, ..."""
+        """Bus names of the robots: ``world.names``, or r0, r1, ..."""
+        if self.world.names is not None:
+            return list(self.world.names)
         return [f"r{i}" for i in range(self.world.robots)]
 
     @property
@@ -170,6 +175,16 @@ class Scenario(_Base):
         w = self.world
         if w.initial_poses is not None and len(w.initial_poses) != w.robots:
             raise ScenarioError(f"world.initial_poses: {len(w.initial_poses)} poses for {w.robots} robots")
+        if w.names is not None:
+            if len(w.names) != w.robots:
+                raise ScenarioError(f"world.names: {len(w.names)} names for {w.robots} robots")
+            if len(set(w.names)) != len(w.names):
+                raise ScenarioError(f"world.names: a name appears twice in {w.names}")
+            for n in w.names:
+                try:
+                    check_name(n, "robot")
+                except ValueError as exc:
+                    raise ScenarioError(f"world.names: {exc}") from None
         try:
             return WorldConfig(
                 noise=self.noise_model(),
@@ -221,7 +236,7 @@ class Scenario(_Base):
         """How robot ``robot``'s agent is wired in this scenario: (neighbour slot order, formation distance [m] per
         neighbour, robot index of its random stream).
 
-        For one of the scenario's robots (``r0``..``rN-1``) with ``graph``: its neighbours in the graph's
+        For one of the scenario's robots (``world.names``, default ``r0``..``rN-1``) with ``graph``: its neighbours in the graph's
         order, as the simulator's slots, and its index. Otherwise (a real robot, or ``graph`` false):
         no fixed neighbours (they are added as they are first seen), every other scenario robot's
         formation distance, and the index derived from the name.
@@ -274,10 +289,13 @@ def decode_scenario(data: bytes | str, origin: str = "scenario") -> Scenario:
 
 
 def encode_scenario(scn: Scenario) -> str:
-    """TOML text of a scenario, every set field written out (a starting point for a file of one's own).
+    """TOML text of a scenario, every set field written out (a starting point for a file of one's own)."""
+    return encode_toml(scn)
 
-    TOML has no null: fields left at None (meaning "not set") are omitted.
-    """
+
+def encode_toml(obj: msgspec.Struct) -> str:
+    """TOML text of a config struct (a scenario, a lab file). TOML has no null: fields left at None
+    (meaning "not set") are omitted."""
     import tomli_w
 
     def drop_none(v: object) -> object:
@@ -287,7 +305,7 @@ def encode_scenario(scn: Scenario) -> str:
             return [drop_none(x) for x in v]
         return v
 
-    return tomli_w.dumps(drop_none(msgspec.to_builtins(scn)))  # type: ignore[arg-type]
+    return tomli_w.dumps(drop_none(msgspec.to_builtins(obj)))  # type: ignore[arg-type]
 
 
 # The paper's experiments (PAPER.md). Fig. 6: kinematic simulator, 4 robots, 3 x 3 m, 0.5 Hz, 60 s.

@@ -60,11 +60,21 @@ def poses_from_recording(path: Path, recover: bool = False, notes: list[str] | N
     """(robots, times (T,), poses (T, N, 3)): the recorded poses on common instants (:func:`align_poses`);
     ``notes`` gets a line saying how they were aligned, when they had to be."""
     per: dict[str, dict[float, tuple[float, float, float]]] = {}
+    received: dict[str, dict[float, tuple[float, float, float]]] = {}
+    sources: set[str] = set()
     for r in read_records(path, recover=recover):
         if not r.topic.endswith("/pose") or not r.schema.endswith("Pose"):
             continue
         d = r.data
+        sources.add(d.get("source", "sim"))
         per.setdefault(d["robot"], {})[float(d["t"])] = (d["x"], d["y"], d["theta"])
+        received.setdefault(d["robot"], {})[r.log_time * 1e-9] = (d["x"], d["y"], d["theta"])
+    if len(sources) > 1:
+        # a mixed swarm: the simulator stamps its own clock, the tracker the wall clock; the recorder's
+        # receive times are the one clock every pose shares
+        per = received
+        if notes is not None:
+            notes.append(f"poses from {', '.join(sorted(sources))}: aligned on the recorder's receive times")
     if len(per) < 2:
         raise ValueError(f"{path}: needs the poses of at least 2 robots, found {len(per)}")
     robots = sorted(per, key=lambda n: (len(n), n))
@@ -81,7 +91,17 @@ def poses_from_recording(path: Path, recover: bool = False, notes: list[str] | N
             f"poses at different instants per robot (camera times): resampled every {step:.3f} s"
             + (f"; {dropped} instants inside gaps longer than {1.5 * step:.3f} s left out" if dropped else "")
         )
+    if sources != {"sim"}:  # wall-clock stamps (tracker, receive times): seconds since the first instant
+        if notes is not None:
+            notes.append(f"times in seconds since the first instant, {_utc(times[0])}")
+        times = times - times[0]
     return robots, times, poses
+
+
+def _utc(t: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
 
 
 def analyze_file(path: Path, out: Path, recover: bool = False) -> str:

@@ -49,6 +49,8 @@ def plot_trajectories(traj: dict[str, NDArray], path: Path, arena: float, title:
             ax.plot(tr[-1, i, 0], tr[-1, i, 1], "x", color=line.get_color(), ms=7)
         lo = min(0.0, float(np.nanmin(tr[..., :2])))
         hi = max(arena, float(np.nanmax(tr[..., :2])))
+        pad = 0.03 * (hi - lo)  # a start or end marker on the edge stays visible
+        lo, hi = lo - pad, hi + pad
         ax.set_xlim(lo, hi)
         ax.set_ylim(lo, hi)
         ax.set_aspect("equal")

@@ -81,7 +81,7 @@ def encode_line(cmd: str, *args: object) -> bytes:
         if isinstance(a, bool):
             parts.append("true" if a else "false")
         elif isinstance(a, float):
-            parts.append(repr(a))
+            parts.append(repr(float(a)))  # float(): a numpy float64 would repr as "np.float64(...)"
         else:
             parts.append(str(a))
     text = ",".join(parts)

@@ -108,9 +108,11 @@ def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: P
 
 
 class AgentProcesses:
-    """The agent processes of a run; a context manager that terminates every one of them on exit."""
+    """The agent processes of a run (or any group of a run's processes, named by ``what``); a context
+    manager that terminates every one of them on exit."""
 
-    def __init__(self, commands: dict[str, list[str]], output=None) -> None:
+    def __init__(self, commands: dict[str, list[str]], output=None, what: str = "agent process") -> None:
+        self.what = what
         # the lifeline: the children hold its read end; this process alone holds the write end
         read_end, self._lifeline = lifeline()
         env = dict(os.environ)
@@ -154,7 +156,7 @@ class AgentProcesses:
                 rc = p.poll()
                 if rc is not None and p.pid not in reported:
                     reported.add(p.pid)
-                    log.warning("agent process %d (robot %s) exited with status %d during the run", p.pid, self.robots[p.pid], rc)
+                    log.warning("%s %d (%s) exited with status %d during the run", self.what, p.pid, self.robots[p.pid], rc)
             stop.wait(0.2)
         if len(reported) == len(self.procs):
             self.all_exited.set()  # none can come back: the simulator need not wait for them
@@ -180,13 +182,12 @@ class AgentProcesses:
 
 
 class RecorderThread:
-    """``swarm sim --record``: the recorder on the launcher's session, in a thread; stopped and joined on exit."""
+    """``swarm sim --record`` (and ``swarm lab --record``): the recorder on the launcher's session, in a thread; stopped and joined on exit."""
 
-    def __init__(self, s: LaunchSettings, sess) -> None:
+    def __init__(self, sess, out: Path, swarm: str, manifest: dict[str, str]) -> None:
         from services.record.recorder import Recorder, RecorderSettings
 
-        assert s.record is not None
-        self.recorder = Recorder(sess, RecorderSettings(out=s.record, swarm=s.swarm, manifest=run_manifest(s)))
+        self.recorder = Recorder(sess, RecorderSettings(out=out, swarm=swarm, manifest=manifest))
         self.stop = threading.Event()
         self.sink = None
         self.thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -242,7 +243,7 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
         )
         # first the simulator: it refuses a swarm another simulator runs before anything is written or started
         sim = stack.enter_context(Simulator(sess, sim_settings))
-        recorder = stack.enter_context(RecorderThread(s, sess)) if s.record is not None else None
+        recorder = stack.enter_context(RecorderThread(sess, s.record, s.swarm, run_manifest(s))) if s.record is not None else None
         commands = {robot: agent_command(s, robot, endpoint, scenario_file) for robot in s.scenario.robot_names()}
         agents = stack.enter_context(AgentProcesses(commands, agent_output))
         if on_agents is not None:
@@ -259,6 +260,11 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
 
 def run_manifest(s: LaunchSettings) -> dict[str, str]:
     """What a recording needs to say about its run."""
+    return manifest(s.scenario, s.controller, s.clock, s.swarm)
+
+
+def manifest(scenario: Scenario, controller: str, clock: str, swarm: str) -> dict[str, str]:
+    """A recording's run manifest: version, commit, scenario, seed, noise, controllers, clock, robots and keys."""
     from importlib.metadata import PackageNotFoundError, version
 
     from schemas.keys import Keys
@@ -271,16 +277,16 @@ def run_manifest(s: LaunchSettings) -> dict[str, str]:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
-    keys = Keys(s.swarm)
+    keys = Keys(swarm)
     return {
         "project_version": ver,
         "git_commit": commit or "unavailable",
-        "scenario_toml": encode_scenario(s.scenario),
-        "seed": str(s.scenario.seed),
-        "noise": repr(s.scenario.noise_model().covariance),
-        "controllers": s.controller,
-        "clock": s.clock,
-        "robots": ",".join(s.scenario.robot_names()),
+        "scenario_toml": encode_scenario(scenario),
+        "seed": str(scenario.seed),
+        "noise": repr(scenario.noise_model().covariance),
+        "controllers": controller,
+        "clock": clock,
+        "robots": ",".join(scenario.robot_names()),
         "key_map": "; ".join(f"{k}={keys.robot('ROBOT', k) if k != 'clock' else keys.clock()}" for k in ("pose", "obs", "odom", "cmd_vel", "belief", "clock")),
     }
 

@@ -230,7 +230,9 @@ class Simulator:
 
             self._pub = {n: (publisher(k.odom(n)), publisher(k.obs(n)), publisher(k.pose(n))) for n in self.names}
             self._clock = publisher(k.clock())
-            stack.enter_context(self.session.declare_subscriber(k.every("cmd_vel"), self._on_cmd))
+            # its own robots' commands only: in a mixed swarm the real robots' twists are the gateways' business
+            for n in self.names:
+                stack.enter_context(self.session.declare_subscriber(k.cmd_vel(n), self._on_cmd))
             stack.enter_context(self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True))
             stack.enter_context(self.session.liveliness().declare_token(k.alive("world", "simulator")))
             self._stack = stack.pop_all()

@@ -1,0 +1,266 @@
+"""The lab file of ``swarm lab LAB.toml``: which robots are real and which simulated, and how to reach them.
+
+A real robot is a Khepera III behind ``swarm gateway`` (its serial line over TCP) seen by the overhead
+camera (``swarm tracker``, by its tracker id or, with ``tracker.associate``, by its starting position);
+a simulated one is a robot of ``swarm simulator`` (real time, sensing off). ``swarm sense`` makes every
+robot's readings from the poses with ``[sensing]`` and ``[noise]``, so real and simulated robots observe
+each other; every robot runs the same agent. Unknown keys are refused with the key named, as in a
+scenario file. Units: m, s, rad, Hz.
+
+From the lab two scenarios are derived (one home for what a run is: :class:`~services.config.scenario.Scenario`):
+:meth:`Lab.agent_scenario` for the agents and ``swarm sense`` (every robot, named as in the lab) and
+:meth:`Lab.sim_scenario` for the simulator (the simulated robots only, at their starting poses).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+from agents.core.agent_step import CONTROLLERS
+from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED
+from schemas.keys import check_name
+from services.config.scenario import MAX_STEPS, AgentSection, NoiseSection, Scenario, ScenarioError, WorldSection, encode_toml
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Probability = Annotated[float, msgspec.Meta(ge=0, lt=1)]
+Controller = Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
+# a simulated run needs a whole day before its trajectory gets large; a lab without a duration ends on Ctrl-C
+UNTIL_STOPPED = 86_400.0
+
+
+class LabError(ScenarioError):
+    """A lab file that cannot be run, with the offending key in the message."""
+
+
+class _Base(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    pass
+
+
+class RobotEntry(_Base):
+    """One robot: ``kind = "real"`` (``khepera`` endpoint, ``tracker_id``) or ``"sim"`` (``pose``)."""
+
+    name: str
+    kind: Literal["real", "sim"]
+    # real: the robot's serial line over TCP, HOST:PORT
+    khepera: str | None = None
+    # real: the id SwisTrack reports for it (omit with tracker.associate: blobs are matched by position)
+    tracker_id: int | None = None
+    # sim: the starting pose; real: where it stands at the start (association's first guess, the fake lab's truth)
+    pose: tuple[float, float, float] | None = None
+    firmware3: bool = False  # real: firmware >= 3.0 motor units
+
+
+class TrackerSection(_Base):
+    """``swarm tracker``'s options: the SwisTrack server, its layout, units and frames."""
+
+    swistrack: str = "127.0.0.1:3000"
+    layout: Literal["2011", "2022"] = "2011"
+    units: Literal["m", "mm"] = "m"
+    pixels_per_meter: Positive | None = None  # use image coordinates
+    heading_offset: float = 0.0
+    heading_sign: Literal[1, -1] = 1
+    origin: tuple[float, float] = (0.0, 0.0)
+    associate: bool = False
+    gate: Positive = 0.2
+    lost_after: Annotated[int, msgspec.Meta(ge=1)] = 30
+
+
+class SensingSection(_Base):
+    """``swarm sense``: virtual range-and-bearing readings from the poses."""
+
+    obs_rate: Positive = 0.5  # [Hz] per pair
+    max_range: Positive | None = None  # [m]
+    drop_prob: Probability = 0.0
+    max_pose_age: Positive = 0.3  # [s]
+    graph: Literal["complete", "range"] = "complete"
+
+
+class GatewaySection(_Base):
+    """``swarm gateway``'s options, the same for every real robot."""
+
+    axle: Positive = KHEPERA3_AXLE
+    max_speed: Positive = KHEPERA3_MAX_WHEEL_SPEED
+    max_accel: Positive = 1.0
+    cmd_timeout: Positive = 0.5
+    odom_rate: Positive = 20.0
+
+
+class FakeSection(_Base):
+    """``swarm lab --fake``: the fake lab's camera."""
+
+    camera_noise: NonNegative = 0.005  # [m]
+    heading_noise: NonNegative = 0.02  # [rad]
+    rate: Positive = 30.0  # [Hz]
+    # robot -> [from, seconds] after the tracker connected: the camera loses that robot (tests of stop-and-go)
+    hide: dict[str, tuple[NonNegative, Positive]] = msgspec.field(default_factory=dict)
+
+
+class Lab(_Base):
+    name: str = "lab"
+    description: str = ""
+    swarm: str = "lab"
+    controller: Controller = "bayesian"
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    duration: Positive | None = None  # [s]; none: until Ctrl-C
+    dt: Positive = DEFAULT_DT  # [s] the agents' and the simulator's period
+    arena: Positive = 3.0  # [m] for plots
+    robots: list[RobotEntry] = msgspec.field(default_factory=list)
+    tracker: TrackerSection = msgspec.field(default_factory=TrackerSection)
+    sensing: SensingSection = msgspec.field(default_factory=SensingSection)
+    noise: NoiseSection = msgspec.field(default_factory=lambda: NoiseSection(sigma_range=0.15, sigma_bearing=0.14))
+    agent: AgentSection = msgspec.field(default_factory=AgentSection)
+    gateway: GatewaySection = msgspec.field(default_factory=GatewaySection)
+    fake: FakeSection = msgspec.field(default_factory=FakeSection)
+
+    def names(self) -> list[str]:
+        return [r.name for r in self.robots]
+
+    def real(self) -> list[RobotEntry]:
+        return [r for r in self.robots if r.kind == "real"]
+
+    def simulated(self) -> list[RobotEntry]:
+        return [r for r in self.robots if r.kind == "sim"]
+
+    def _world(self, robots: list[RobotEntry], poses: bool, graph: str) -> WorldSection:
+        s = self.sensing
+        return WorldSection(
+            robots=len(robots),
+            names=[r.name for r in robots],
+            dt=self.dt,
+            arena=self.arena,
+            obs_rate=s.obs_rate,
+            max_range=s.max_range,
+            drop_prob=s.drop_prob,
+            graph=graph,  # type: ignore[arg-type]
+            graph_range=s.max_range if graph == "range" else None,
+            max_speed=self.gateway.max_speed,
+            axle=self.gateway.axle,
+            initial_poses=[r.pose for r in robots] if poses else None,  # type: ignore[misc]
+        )
+
+    def _scenario(self, world: WorldSection, duration: float | None) -> Scenario:
+        return Scenario(
+            name=self.name,
+            description=self.description,
+            seed=self.seed,
+            runs=1,
+            duration=duration or UNTIL_STOPPED,
+            controllers=[self.controller],
+            world=world,
+            noise=self.noise,
+            agent=self.agent,
+        )
+
+    def agent_scenario(self) -> Scenario:
+        """Every robot, named as in the lab: the agents' noise model, parameters and graph, and ``swarm sense``'s.
+
+        A range graph is fixed from the starting poses, so it needs every robot's ``pose``."""
+        graph = self.sensing.graph
+        return self._scenario(self._world(self.robots, poses=graph == "range", graph=graph), self.duration)
+
+    def sim_scenario(self) -> Scenario | None:
+        """The simulated robots at their starting poses (None when every robot is real). It runs until the
+        lab stops it: the lab's duration counts from when every robot is seen, which the simulator cannot know."""
+        sim = self.simulated()
+        if not sim:
+            return None
+        return self._scenario(self._world(sim, poses=True, graph="complete"), None)
+
+
+def _check(lab: Lab, origin: str) -> Lab:
+    def fail(key: str, why: str) -> LabError:
+        return LabError(f"{origin}: {key}: {why}")
+
+    try:
+        check_name(lab.swarm, "swarm")
+    except ValueError as exc:
+        raise fail("swarm", str(exc)) from None
+    if len(lab.robots) < 2:
+        raise fail("robots", f"a swarm needs at least 2 robots, the lab lists {len(lab.robots)}")
+    seen: set[str] = set()
+    ids: dict[int, str] = {}
+    for i, r in enumerate(lab.robots):
+        key = f"robots[{i}]"
+        try:
+            check_name(r.name, "robot")
+        except ValueError as exc:
+            raise fail(f"{key}.name", str(exc)) from None
+        if r.name in seen:
+            raise fail(f"{key}.name", f"{r.name!r} appears twice")
+        seen.add(r.name)
+        if r.kind == "sim":
+            if r.pose is None:
+                raise fail(f"{key}.pose", f"simulated robot {r.name} needs its starting pose [x, y, theta]")
+            if r.khepera is not None or r.tracker_id is not None:
+                raise fail(key, f"simulated robot {r.name} has no khepera endpoint or tracker id")
+            continue
+        if r.khepera is None:
+            raise fail(f"{key}.khepera", f"real robot {r.name} needs its Khepera endpoint HOST:PORT")
+        parse_endpoint(r.khepera, f"{origin}: {key}.khepera")
+        if lab.tracker.associate:
+            if r.pose is None:
+                raise fail(f"{key}.pose", f"tracker.associate matches blobs to starting positions: give {r.name}'s pose")
+        elif r.tracker_id is None:
+            raise fail(f"{key}.tracker_id", f"real robot {r.name} needs its tracker id (or set tracker.associate)")
+        if r.tracker_id is not None:
+            if r.tracker_id in ids:
+                raise fail(f"{key}.tracker_id", f"id {r.tracker_id} is also {ids[r.tracker_id]}'s")
+            ids[r.tracker_id] = r.name
+    if len(lab.simulated()) == 1:
+        raise fail("robots", "a lab simulates none or at least 2 robots (the simulator's world needs 2); make it real or add one")
+    if lab.sensing.graph == "range":
+        if lab.sensing.max_range is None:
+            raise fail("sensing.graph", "a range graph needs sensing.max_range")
+        missing = [r.name for r in lab.robots if r.pose is None]
+        if missing:
+            raise fail("sensing.graph", f"a range graph is fixed from the starting poses: give the pose of {', '.join(missing)}")
+    parse_endpoint(lab.tracker.swistrack, f"{origin}: tracker.swistrack")
+    for name in lab.fake.hide:
+        if name not in [r.name for r in lab.real()]:
+            raise fail("fake.hide", f"{name!r} is not a real robot of the lab: the camera sees only those")
+    if lab.duration is not None and lab.duration / lab.dt > MAX_STEPS:
+        raise fail("duration", f"{lab.duration:g} s is more than {MAX_STEPS} steps of {lab.dt:g} s")
+    try:
+        lab.agent_scenario().world_config()
+        sim = lab.sim_scenario()
+        if sim is not None:
+            sim.world_config()
+    except ScenarioError as exc:
+        raise LabError(f"{origin}: {exc}") from None
+    return lab
+
+
+def parse_endpoint(text: str, what: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); LabError naming ``what`` otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise LabError(f"{what}: expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def decode_lab(data: bytes | str, origin: str = "lab") -> Lab:
+    try:
+        lab = msgspec.toml.decode(data, type=Lab)
+    except msgspec.ValidationError as exc:
+        raise LabError(f"{origin}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise LabError(f"{origin}: not valid TOML: {exc}") from None
+    return _check(lab, origin)
+
+
+def load_lab(path: str | Path) -> Lab:
+    """Read and validate a lab file; LabError names the file and the key."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise LabError(f"cannot read lab file {p}: {exc.strerror}") from None
+    return decode_lab(data, str(p))
+
+
+def encode_lab(lab: Lab) -> str:
+    return encode_toml(lab)

@@ -1,0 +1,366 @@
+"""``swarm lab LAB.toml``: a real or mixed swarm by one command.
+
+Starts, each as its own process (fresh interpreters, as ``swarm sim`` does) on one Zenoh router
+(embedded, or joined with ``connect``): with ``fake``, the fake lab first (fake Khepera IIIs at the
+real robots' endpoints, a fake SwisTrack seeing them); the tracker; one gateway per real robot; the
+simulator for the simulated robots (real time, sensing off); ``swarm sense``; one agent per robot.
+Then it watches every robot's ``pose`` and shows the pairwise RMSE until ``duration`` has passed since
+every robot was first seen, or Ctrl-C. Stopping goes in reverse: the agents first (their last twists
+are zero), then the gateways (zero wheel speeds), the simulator, sensing and tracker, the fake lab.
+
+Faults end honestly: a process that exits during the run, or a robot never seen within
+``start_timeout``, ends the run and makes it incomplete (``swarm lab`` exits 1). Every process's
+output goes to ``<out>/logs/<process>.log``; the RMSE curve (poses resampled on the camera's frame
+period, :func:`services.offline.analysis.align_poses`) and the plots go to ``<out>``.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
+from schemas.codec import CODECS, Rejections
+from schemas.keys import Keys
+from services.config.lab import Lab, LabError, encode_lab, parse_endpoint
+from services.config.paths import OutputLock, writable_dir, writable_file
+from services.config.runtime import free_tcp_port, session
+from services.config.scenario import encode_scenario
+from services.config.zenoh_config import ZenohOptions
+from services.sim.launcher import AgentProcesses, RecorderThread, manifest
+
+log = logging.getLogger("swarm.lab")
+READY_TIMEOUT = 30.0  # [s] for the fake lab to listen
+
+
+@dataclass
+class LabSettings:
+    lab: Lab
+    fake: bool = False
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    out: Path = Path("out/lab")
+    record: Path | None = None
+    log_level: str = "info"  # of the lab's processes (their logs are files)
+    force: bool = False
+    start_timeout: float = 60.0  # [s] for every robot's first pose
+    status_every: float = 10.0
+
+
+@dataclass
+class LabResult:
+    names: list[str]
+    times: np.ndarray  # (T,) [s] since every robot was first seen
+    poses: np.ndarray  # (T, N, 3)
+    ran: float = 0.0  # [s] of wall time since every robot was first seen
+    planned: float | None = None
+    interrupted: bool = False
+    failed: list[str] = field(default_factory=list)  # processes that exited during the run, with their status
+    unseen: list[str] = field(default_factory=list)  # robots never seen
+    gaps: int = 0  # resampled instants left out (a robot unseen for longer than 1.5 frame periods)
+    recording: str | None = None
+    recording_failed: bool = False
+    rejected_poses: int = 0
+
+    @property
+    def rmse(self) -> np.ndarray:
+        return pairwise_rmse(self.poses) if len(self.times) else np.empty(0)
+
+    def faults(self) -> list[str]:
+        out = []
+        if self.unseen:
+            out.append(f"never seen: {', '.join(self.unseen)}")
+        if self.failed:
+            out.append("exited during the run: " + "; ".join(self.failed))
+        if self.recording_failed:
+            out.append("the recording failed")
+        return out
+
+    @property
+    def complete(self) -> bool:
+        return not self.faults() and not self.interrupted
+
+
+def check_settings(s: LabSettings) -> None:
+    """What can be refused before anything starts (LabError / PathError / ValueError, one line each)."""
+    if s.connect and s.listen:
+        raise ValueError("--listen sets where the embedded router listens; with --connect no router is started: give one or the other")
+    if s.record is not None:
+        writable_file(s.record, "recording")
+    writable_dir(s.out)
+    if s.fake:
+        fake_ports(s.lab)
+    with OutputLock(s.out, force=s.force):
+        pass
+
+
+def fake_ports(lab: Lab) -> tuple[str, int, int]:
+    """(host, SwisTrack port, first Khepera port) of the fake lab at the lab file's endpoints (LabError if it cannot)."""
+    host, track_port = parse_endpoint(lab.tracker.swistrack, "tracker.swistrack")
+    real = lab.real()
+    if not real:
+        return host, track_port, 0
+    ends = [parse_endpoint(r.khepera or "", f"{r.name}.khepera") for r in real]
+    base = ends[0][1]
+    for i, (r, (h, port)) in enumerate(zip(real, ends)):
+        if h != host or port != base + i:
+            raise LabError(
+                f"swarm lab --fake starts one fake lab on {host}: the real robots' khepera endpoints must be {host}:{base}, "
+                f"{host}:{base + 1}, ... in the file's order ({r.name} is {h}:{port})"
+            )
+    return host, track_port, base
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def commands(s: LabSettings, endpoint: str, agents_file: Path, sim_file: Path | None) -> list[tuple[str, dict[str, list[str]]]]:
+    """The lab's process groups in starting order: (group, {process name: command line})."""
+    lab, level = s.lab, s.log_level
+    bus = ["--swarm", lab.swarm, "--mode", "client", "--connect", endpoint, "--log-level", level]
+    groups: list[tuple[str, dict[str, list[str]]]] = []
+    real = lab.real()
+    t = lab.tracker
+    if s.fake:
+        host, track_port, base = fake_ports(lab)
+        fake = ["fake-lab", "--robots", ",".join(r.name for r in real), "--host", host, "--swistrack-port", str(track_port),
+                "--khepera-port-base", str(base), "--layout", t.layout, "--units", t.units, "--seed", str(lab.seed),
+                "--camera-noise", str(lab.fake.camera_noise), "--heading-noise", str(lab.fake.heading_noise),
+                "--rate", str(lab.fake.rate), "--arena", str(lab.arena), "--log-level", level]  # fmt: skip
+        if t.pixels_per_meter is not None:
+            fake += ["--pixels-per-meter", str(t.pixels_per_meter)]
+        ids = [f"{r.tracker_id}={r.name}" for r in real if r.tracker_id is not None and not t.associate]
+        if ids:
+            fake += ["--ids", ",".join(ids)]
+        fake += [a for r in real if r.pose is not None for a in ("--pose", f"{r.name}=" + ",".join(map(repr, r.pose)))]
+        fake += [a for r, (start, seconds) in lab.fake.hide.items() for a in ("--hide", f"{r}={start!r},{seconds!r}")]
+        if real:
+            groups.append(("fake lab", {"fake-lab": _cli(*fake)}))
+    services: dict[str, list[str]] = {}
+    if real:
+        track = ["tracker", "--swistrack", t.swistrack, "--layout", t.layout, "--units", t.units,
+                 "--heading-offset", repr(t.heading_offset), "--heading-sign", str(t.heading_sign),
+                 "--origin", ",".join(map(repr, t.origin)), "--gate", repr(t.gate), "--lost-after", str(t.lost_after),
+                 "--status-every", str(s.status_every), *bus]  # fmt: skip
+        if t.pixels_per_meter is not None:
+            track += ["--pixels", "--pixels-per-meter", repr(t.pixels_per_meter)]
+        if t.associate:
+            track += ["--associate", *(a for r in real if r.pose for a in ("--initial", f"{r.name}={r.pose[0]!r},{r.pose[1]!r}"))]
+        else:
+            track += ["--ids", ",".join(f"{r.tracker_id}={r.name}" for r in real)]
+        services["tracker"] = _cli(*track)
+        g = lab.gateway
+        for r in real:
+            services[f"gateway-{r.name}"] = _cli(
+                "gateway", "--robot", r.name, "--khepera", r.khepera or "", "--axle", repr(g.axle), "--max-speed", repr(g.max_speed),
+                "--max-accel", repr(g.max_accel), "--cmd-timeout", repr(g.cmd_timeout), "--odom-rate", repr(g.odom_rate),
+                *(["--firmware3"] if r.firmware3 else []), *bus,
+            )  # fmt: skip
+    if sim_file is not None:
+        services["simulator"] = _cli("simulator", "--scenario", str(sim_file), "--realtime", "--sensing", "off", *bus)
+    services["sense"] = _cli("sense", "--scenario", str(agents_file), "--max-pose-age", repr(lab.sensing.max_pose_age), *bus)
+    groups.append(("service", services))
+    agents = {
+        r.name: _cli("agent", "--robot", r.name, "--scenario", str(agents_file), "--controller", lab.controller, "--clock", "realtime",
+                     "--status-every", str(s.status_every), *bus)  # fmt: skip
+        for r in lab.robots
+    }
+    groups.append(("agent", agents))
+    return groups
+
+
+def _wait_listening(host: str, port: int, timeout: float, procs: AgentProcesses) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(p.poll() is not None for p in procs.procs):
+            raise LabError("the fake lab exited at start: see its log")
+        try:
+            socket.create_connection((host, port), timeout=0.5).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise LabError(f"the fake lab did not listen on {host}:{port} within {timeout:g} s")
+
+
+class PoseLog:
+    """Every robot's poses as they arrive (receive time, monotonic): the lab's view of the swarm."""
+
+    def __init__(self, names: list[str], keys: Keys) -> None:
+        self.names = names
+        self.keys = keys
+        self.rows: dict[str, list[tuple[float, float, float, float]]] = {n: [] for n in names}
+        self.rejections = Rejections()
+        self._lock = threading.Lock()
+
+    def on_pose(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            robot, _ = self.keys.parse(key)
+        except ValueError:
+            return
+        if robot not in self.rows:
+            return
+        msg = CODECS["pose"].decode(sample.payload.to_bytes(), key, self.rejections, robot=robot)
+        if msg is not None:
+            with self._lock:
+                self.rows[robot].append((time.monotonic(), msg.x, msg.y, msg.theta))  # type: ignore[arg-type]
+
+    def seen(self) -> list[str]:
+        with self._lock:
+            return [n for n in self.names if self.rows[n]]
+
+    def latest(self) -> np.ndarray | None:
+        """(N, 3) the latest pose of every robot, or None until every robot has been seen."""
+        with self._lock:
+            if not all(self.rows[n] for n in self.names):
+                return None
+            return np.array([self.rows[n][-1][1:] for n in self.names])
+
+    def aligned(self, t0: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """(times (T,) [s] since ``t0``, poses (T, N, 3), instants left out): every robot on one time grid."""
+        from services.offline.analysis import align_poses
+
+        with self._lock:
+            per = {n: np.array([r for r in self.rows[n] if r[0] >= t0 - 1.0], dtype=float) for n in self.names}
+        if any(v.shape[0] < 2 for v in per.values()):
+            return np.empty(0), np.empty((0, len(self.names), 3)), 0
+        times, poses, dropped, _ = align_poses(per)
+        keep = times >= t0
+        return times[keep] - t0, poses[keep], dropped
+
+
+def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, float | None, int], None] | None = None) -> LabResult:
+    """Run the lab until its duration or ``stop``; every process is stopped on every exit path.
+
+    progress(seconds since every robot was seen (0 before), RMSE [m] or None, robots seen): twice a second."""
+    lab = s.lab
+    check_settings(s)
+    names = lab.names()
+    keys = Keys(lab.swarm)
+    poses = PoseLog(names, keys)
+    result = LabResult(names=names, times=np.empty(0), poses=np.empty((0, len(names), 3)), planned=lab.duration)
+    logs = s.out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    with ExitStack() as stack:
+        stack.enter_context(OutputLock(s.out, force=s.force))
+        agents_scn, sim_scn = lab.agent_scenario(), lab.sim_scenario()
+        (s.out / "lab.toml").write_text(encode_lab(lab))
+        private = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="swarm-lab-")))
+        agents_file = private / "agents.toml"
+        agents_file.write_text(encode_scenario(agents_scn))
+        sim_file = None
+        if sim_scn is not None:
+            sim_file = private / "sim.toml"
+            sim_file.write_text(encode_scenario(sim_scn))
+        if s.connect:
+            endpoint = s.connect[0]
+            opts = ZenohOptions(mode="peer", connect=tuple(s.connect))
+        else:
+            listen = list(s.listen) or [f"tcp/127.0.0.1:{free_tcp_port()}"]
+            endpoint = listen[0]
+            stack.enter_context(session(ZenohOptions(mode="router", listen=tuple(listen))))
+            opts = ZenohOptions(mode="peer", connect=(endpoint,))
+        sess = stack.enter_context(session(opts))
+        stack.enter_context(sess.declare_subscriber(keys.every("pose"), poses.on_pose))
+        recorder = None
+        if s.record is not None:
+            meta = manifest(agents_scn, lab.controller, "realtime", lab.swarm) | {"lab_toml": encode_lab(lab), "fake_lab": str(s.fake)}
+            recorder = stack.enter_context(RecorderThread(sess, s.record, lab.swarm, meta))
+        groups: list[AgentProcesses] = []
+
+        def output(name: str):
+            return stack.enter_context(open(logs / f"{name}.log", "w"))
+
+        for what, cmds in commands(s, endpoint, agents_file, sim_file):
+            group = stack.enter_context(AgentProcesses(cmds, output, what=f"{what} process"))
+            groups.append(group)
+            if what == "fake lab":
+                host, port, _ = fake_ports(lab)
+                _wait_listening(host, port, READY_TIMEOUT, group)
+        log.info("lab %s: %d processes started on %s", lab.name, sum(len(g.procs) for g in groups), endpoint)
+        started = time.monotonic()
+        t0: float | None = None
+        next_report = started
+        while not stop.is_set():
+            now = time.monotonic()
+            for g in groups:
+                for p in g.procs:
+                    rc = p.poll()
+                    label = f"{g.robots[p.pid]} (status {rc})"
+                    if rc is not None and label not in result.failed:
+                        result.failed.append(label)
+                        log.warning("%s %s exited during the run with status %d: see %s", g.what, g.robots[p.pid], rc, logs / f"{g.robots[p.pid]}.log")
+            if result.failed:
+                break
+            latest = poses.latest()
+            if t0 is None and latest is not None:
+                t0 = now
+                log.info("every robot seen after %.1f s", now - started)
+            if t0 is None and now - started > s.start_timeout:
+                result.unseen = [n for n in names if n not in poses.seen()]
+                break
+            if t0 is not None and lab.duration is not None and now - t0 >= lab.duration:
+                break
+            if progress is not None and now >= next_report:
+                next_report = now + 0.5
+                progress(0.0 if t0 is None else now - t0, None if latest is None else float(pairwise_rmse(latest[None])[0]), len(poses.seen()))
+            stop.wait(0.1)
+        result.interrupted = stop.is_set()
+        end = time.monotonic()
+        result.ran = 0.0 if t0 is None else end - t0
+        for g in reversed(groups):  # agents first: their last twists are zero; then gateways stop the wheels
+            g.terminate(own_exit=0.0)
+        if recorder is not None:
+            result.recording = recorder.finish()
+            result.recording_failed = recorder.sink is None
+        result.rejected_poses = poses.rejections.total
+        if t0 is not None:
+            result.times, result.poses, result.gaps = poses.aligned(t0)
+    return result
+
+
+def report(s: LabSettings, res: LabResult) -> str:
+    """Write ``rmse.csv``, ``rmse.png`` and ``trajectories.png`` into ``s.out``; the run's summary as text."""
+    from services.offline.plots import plot_rmse, plot_trajectories
+    from services.offline.results import write_rmse_csv
+
+    lab, out = s.lab, s.out
+    lines = []
+    c = lab.controller
+    kinds = ", ".join(f"{r.name} {r.kind}" for r in lab.robots)
+    if len(res.times) >= 2:
+        rmse = res.rmse
+        write_rmse_csv(out / "rmse.csv", res.times, {c: rmse[None]})
+        plot_rmse(res.times, {c: rmse[None]}, out / "rmse.png", title=f"swarm lab {lab.name}: {c}")
+        plot_trajectories({c: res.poses}, out / "trajectories.png", lab.arena, title=f"{lab.name}: {len(lab.real())} real + {len(lab.simulated())} simulated")
+        conv = time_below(rmse, res.times)
+        lines.append(
+            f"ran {res.ran:.1f} s ({kinds}); RMSE from the poses {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below {CONVERGED_RMSE:g} m "
+            + ("never" if not np.isfinite(conv) else f"at {conv:.1f} s")
+            + (f"; {res.gaps} instants inside tracking gaps left out" if res.gaps else "")
+        )
+        lines.append(f"wrote {out / 'rmse.csv'}, {out / 'rmse.png'}, {out / 'trajectories.png'}, {out / 'lab.toml'}; logs in {out / 'logs'}")
+    else:
+        lines.append(f"no RMSE curve: the robots were not all seen long enough; logs in {out / 'logs'}")
+    if res.rejected_poses:
+        lines.append(f"rejected pose payloads: {res.rejected_poses}")
+    if res.recording is not None:
+        lines.append(res.recording)
+    faults = res.faults()
+    if res.interrupted and not faults:
+        lines.append("run interrupted")
+    else:
+        lines.append("run complete" if not faults else "run INCOMPLETE: " + "; ".join(faults))
+    return "\n".join(lines)
