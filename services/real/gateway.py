@@ -7,6 +7,14 @@ the curvature kept and to ``max_accel`` per wheel, then reads the encoders (``R`
 ``Odometry``: measured u and omega over the period and the dead-reckoned pose, encoder wrap-around
 handled. It reconnects with backoff (0.2 s doubling to 5 s); a missing or malformed reply is
 counted, never fatal; on every exit it can catch it sends zero speeds.
+
+With ``rab_host``/``rab_port`` set, a second thread is a TCP client of the robot's range-and-bearing
+board (:mod:`services.real.rab`, the sans-IO parser), with the same reconnection: the readings of
+the board ids in ``rab_ids`` become the robot's ``obs``, one ``RangeBearing`` per ``recv()`` batch
+(the board prints all robots seen in one 50 ms cycle at once, so a batch is about one cycle),
+stamped with the wall time the batch arrived. Readings of ids not in ``rab_ids``, or mapped to the
+robot itself, are counted and dropped; so are malformed lines. Its counters, prefixed ``rab_``, join
+the gateway's at exit.
 """
 
 from __future__ import annotations
@@ -17,21 +25,25 @@ import socket
 import threading
 import time
 from contextlib import ExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 
 from agents.core.geometry import wrap_angle
 from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED
 from schemas.codec import CODECS, Rejections
-from schemas.keys import Keys
-from schemas.messages import Odometry
+from schemas.keys import Keys, check_name
+from schemas.messages import Odometry, RangeBearing, Reading
 from services.real.khepera import UNITS_PER_MMS, Reply, ReplyParser, encoder_delta, read_encoders, set_speeds, wheel_speeds, wheels_to_twist
+from services.real.rab import MAX_ID, RabParser
 from services.real.reconnect import connections
 
 log = logging.getLogger("swarm.gateway")
 REPLY_TIMEOUT = 0.2  # [s] the longest wait for one reply
 COUNTERS = ("periods", "twists", "speed_commands", "odometry", "deadman_stops", "missing_replies", "reconnects")
+RAB_RECV_TIMEOUT = 0.2  # [s] a blocking read of the board looks at the stop event this often
+# The board link's own counters (besides its parser's), all reported with the prefix rab_.
+RAB_COUNTERS = ("reconnects", "obs", "unknown_ids", "own_ids")
 
 
 @dataclass
@@ -49,6 +61,23 @@ class GatewaySettings:
     cmd_timeout: float = 0.5  # [s]
     odom_rate: float = 20.0  # [Hz]
     status_every: float = 10.0  # [s]
+    rab_host: str | None = None  # the range-and-bearing board's TCP endpoint; None: no board
+    rab_port: int | None = None
+    rab_ids: dict[int, str] = field(default_factory=dict)  # board id -> robot name
+
+    def __post_init__(self) -> None:
+        if (self.rab_host is None) != (self.rab_port is None):
+            raise ValueError("the range-and-bearing board needs both a host and a port")
+        if self.rab and not self.rab_ids:
+            raise ValueError("the range-and-bearing board needs its ids' robot names (--rab-ids 3=r1,4=r2)")
+        for board_id, name in self.rab_ids.items():
+            if not 0 <= board_id <= MAX_ID:
+                raise ValueError(f"board ids are 0..{MAX_ID}, not {board_id}")
+            check_name(name, "robot")
+
+    @property
+    def rab(self) -> bool:
+        return self.rab_host is not None
 
 
 class _Link:
@@ -93,6 +122,9 @@ class Gateway:
         self.pose = [0.0, 0.0, 0.0]  # dead-reckoned in the odometry frame
         self.seq = 0
         self.malformed = 0
+        self.rab_parser = RabParser()
+        self.rab_stats = {k: 0 for k in RAB_COUNTERS}
+        self.rab_seq = 0
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=self.s.robot)
@@ -125,6 +157,14 @@ class Gateway:
             odom_pub = stack.enter_context(self.session.declare_publisher(self.keys.odom(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
             stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self._on_cmd))
             stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.s.robot, "gateway")))
+            if self.s.rab:
+                obs_pub = stack.enter_context(self.session.declare_publisher(self.keys.obs(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
+                # Its own stop: the board thread ends when run does, whatever ends it (an exception included).
+                rab_stop = threading.Event()
+                rab_thread = threading.Thread(target=self._read_board, args=(obs_pub, rab_stop), name=f"{self.s.robot}-rab", daemon=True)
+                rab_thread.start()
+                stack.callback(rab_thread.join)
+                stack.callback(rab_stop.set)  # LIFO: set before the join, both before obs_pub is undeclared
             for conn in connections(self.s.host, self.s.port, f"{self.s.robot}: khepera", stop, self.stats):
                 link = _Link(conn)
                 try:
@@ -138,6 +178,8 @@ class Gateway:
                     except OSError:
                         pass
         counters = {**self.stats, "malformed_replies": self.malformed, "rejected_twists": self.rejections.total}
+        if self.s.rab:
+            counters.update(self.rab_counters())
         log.info("%s: gateway final: %s", self.s.robot, counters)
         return counters
 
@@ -183,3 +225,47 @@ class Gateway:
             if now >= next_status:
                 next_status = now + self.s.status_every
                 log.info("%s: gateway status: %s", self.s.robot, self.stats)
+
+    def rab_counters(self) -> dict[str, int]:
+        """The board link's counters and its parser's, prefixed ``rab_``."""
+        return {f"rab_{k}": v for k, v in {**self.rab_stats, **self.rab_parser.stats}.items()}
+
+    def _read_board(self, obs_pub: zenoh.Publisher, stop: threading.Event) -> None:
+        """The board thread: until ``stop``, (re)connect, parse, publish each batch's readings as one ``RangeBearing``."""
+        assert self.s.rab_host is not None and self.s.rab_port is not None
+        next_status = time.monotonic() + self.s.status_every
+        for conn in connections(self.s.rab_host, self.s.rab_port, f"{self.s.robot}: range-and-bearing board", stop, self.rab_stats):
+            conn.settimeout(RAB_RECV_TIMEOUT)
+            try:
+                while not stop.is_set():
+                    try:
+                        data = conn.recv(65536)
+                    except TimeoutError:
+                        data = None  # the board prints only when it sees a robot: silence is normal
+                    if data == b"":
+                        log.warning("%s: range-and-bearing board closed the connection", self.s.robot)
+                        break
+                    if data:
+                        self._publish_readings(obs_pub, data, time.time())
+                    if time.monotonic() >= next_status:
+                        next_status = time.monotonic() + self.s.status_every
+                        log.info("%s: gateway rab status: %s", self.s.robot, self.rab_counters())
+            except OSError as exc:
+                log.warning("%s: range-and-bearing board link lost: %s", self.s.robot, exc.strerror or exc)
+            self.rab_parser.reset()  # a line cut off by the disconnect is dropped, never glued to the next connection's
+
+    def _publish_readings(self, obs_pub: zenoh.Publisher, data: bytes, t: float) -> None:
+        """One ``recv()`` batch, arrived at ``t`` [s, Unix time] -> at most one ``RangeBearing`` on the robot's ``obs``."""
+        readings: list[Reading] = []
+        for r in self.rab_parser.feed(data):
+            neighbor = self.s.rab_ids.get(r.id)
+            if neighbor is None:
+                self.rab_stats["unknown_ids"] += 1
+            elif neighbor == self.s.robot:  # one id map shared by every robot's gateway lists this robot too
+                self.rab_stats["own_ids"] += 1
+            else:
+                readings.append(Reading(neighbor=neighbor, t=t, range=r.range, bearing=r.bearing))
+        if readings:  # in real time an empty message says nothing: none is sent
+            obs_pub.put(CODECS["obs"].encode(RangeBearing(robot=self.s.robot, t=t, seq=self.rab_seq, readings=readings)))
+            self.rab_seq += 1
+            self.rab_stats["obs"] += 1

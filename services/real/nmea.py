@@ -35,8 +35,9 @@ _PARTICLE_FIELDS = {"2011": 7, "2022": 9}
 # take " 5", "1_0", "nan", "infinity" or non-ASCII digits.
 _INT = re.compile(r"[+-]?[0-9]+")
 _FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
-_PRINTABLE = re.compile(rb"[\x20-\x7e]*")
-_HEX = frozenset(b"0123456789abcdefABCDEF")
+# what a line of these ASCII protocols may hold, and a checksum's digits (the range-and-bearing board's parser too)
+PRINTABLE = re.compile(rb"[\x20-\x7e]*")
+HEX = frozenset(b"0123456789abcdefABCDEF")
 
 
 @dataclass(frozen=True)
@@ -96,11 +97,13 @@ def subscribe_command() -> bytes:
     return encode_line("SUBSCRIBE", "STEP_START", "FRAMENUMBER", "PARTICLE", "STEP_STOP")
 
 
-def _int(s: str) -> int | None:
+def strict_int(s: str) -> int | None:
+    """The integer ``s`` spells in %d syntax, or None."""
     return int(s) if _INT.fullmatch(s) else None
 
 
-def _float(s: str) -> float | None:
+def strict_float(s: str) -> float | None:
+    """The finite number ``s`` spells in %d/%f/%e syntax, or None."""
     if not _FLOAT.fullmatch(s):
         return None
     v = float(s)
@@ -205,14 +208,14 @@ class NmeaParser:
         if star >= 0:
             hh = body[star + 1 :]
             body = body[:star]
-            if len(hh) != 2 or not _HEX.issuperset(hh):
+            if len(hh) != 2 or not HEX.issuperset(hh):
                 st["malformed"] += 1
                 return
             # Checked before the content: a line damaged in transit is a checksum failure, whatever it now holds.
             if int(hh, 16) != checksum(body):
                 st["bad_checksum"] += 1
                 return
-        if not _PRINTABLE.fullmatch(body):  # control or non-ASCII bytes: not from a SwisTrack server
+        if not PRINTABLE.fullmatch(body):  # control or non-ASCII bytes: not from a SwisTrack server
             st["malformed"] += 1
             return
         fields = body.decode("ascii").split(",")
@@ -231,7 +234,7 @@ class NmeaParser:
             self._particles = None
             self._number = None
         elif cmd == "FRAMENUMBER":
-            number = _int(fields[1]) if len(fields) == 2 else None
+            number = strict_int(fields[1]) if len(fields) == 2 else None
             if number is None or self._particles is None:
                 st["malformed"] += 1
                 return
@@ -252,8 +255,8 @@ class NmeaParser:
     def _particle(self, fields: list[str]) -> Particle | None:
         if len(fields) != _PARTICLE_FIELDS[self.layout]:
             return None
-        pid = _int(fields[1])
-        vals = [_float(f) for f in fields[2:]]
+        pid = strict_int(fields[1])
+        vals = [strict_float(f) for f in fields[2:]]
         if pid is None or None in vals:
             return None
         if self.layout == "2011":
