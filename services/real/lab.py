@@ -5,8 +5,9 @@ Starts, each as its own process (fresh interpreters, as ``swarm sim`` does) on o
 real robots' endpoints, a fake SwisTrack seeing them); the tracker; one gateway per real robot; the
 simulator for the simulated robots (real time, sensing off); ``swarm sense``; one agent per robot.
 Then it watches every robot's ``pose`` and shows the pairwise RMSE until ``duration`` has passed since
-every robot was first seen, or Ctrl-C. Stopping goes in reverse: the agents first (their last twists
-are zero), then the gateways (zero wheel speeds), the simulator, sensing and tracker, the fake lab.
+every robot was first seen, or Ctrl-C. Stopping goes in reverse: the simulator first (its robots
+freeze), the agents (their last twists are zero), then the gateways (zero wheel speeds), sensing and
+tracker, the fake lab.
 
 Faults end honestly: a process that exits during the run, or a robot never seen within
 ``start_timeout``, ends the run and makes it incomplete (``swarm lab`` exits 1). Every process's
@@ -168,8 +169,6 @@ def commands(s: LabSettings, endpoint: str, agents_file: Path, sim_file: Path | 
                 "--max-accel", repr(g.max_accel), "--cmd-timeout", repr(g.cmd_timeout), "--odom-rate", repr(g.odom_rate),
                 *(["--firmware3"] if r.firmware3 else []), *bus,
             )  # fmt: skip
-    if sim_file is not None:
-        services["simulator"] = _cli("simulator", "--scenario", str(sim_file), "--realtime", "--sensing", "off", *bus)
     services["sense"] = _cli("sense", "--scenario", str(agents_file), "--max-pose-age", repr(lab.sensing.max_pose_age), *bus)
     groups.append(("service", services))
     agents = {
@@ -178,6 +177,9 @@ def commands(s: LabSettings, endpoint: str, agents_file: Path, sim_file: Path | 
         for r in lab.robots
     }
     groups.append(("agent", agents))
+    if sim_file is not None:
+        # last in, first out: the simulated robots freeze before their agents go, so its log does not call them dropped
+        groups.append(("simulator", {"simulator": _cli("simulator", "--scenario", str(sim_file), "--realtime", "--sensing", "off", *bus)}))
     return groups
 
 
