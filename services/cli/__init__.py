@@ -42,6 +42,7 @@ COMMANDS = (
     "fake_lab",
     "experiment",
     "check_condition",
+    "status",
     "schema",
 )
 

@@ -177,6 +177,7 @@ class Tracker:
         """Until ``stop``: connect (and reconnect with backoff), parse, publish; returns the counters."""
         next_status = time.monotonic() + self.s.status_every
         with ExitStack() as stack:
+            stack.enter_context(self.session.liveliness().declare_token(self.keys.alive("world", "tracker")))  # for swarm status
             for conn in connections(self.s.host, self.s.port, "swistrack", stop, self.stats):
                 conn.settimeout(RECV_TIMEOUT)
                 try:

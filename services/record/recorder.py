@@ -151,6 +151,7 @@ class Recorder:
         then on is recorded). Returns the sink, closed."""
         exprs = self.s.keys or [self.keys.all()]
         subs = [self.session.declare_subscriber(e, self._on_sample) for e in exprs]
+        token = self.session.liveliness().declare_token(self.keys.alive("world", "recorder"))  # for swarm status
         self.sink = sink = McapSink(self.s)
         self.ready.set()
         if on_ready is not None:
@@ -166,6 +167,7 @@ class Recorder:
         finally:
             for sub in subs:
                 sub.undeclare()
+            token.undeclare()
             while not self.q.empty():
                 self._drain(sink, timeout=0.0)
             if self.overflow:

@@ -124,6 +124,7 @@ class SensingService:
         with ExitStack() as stack:
             pubs = {r: stack.enter_context(self.session.declare_publisher(keys.obs(r), congestion_control=zenoh.CongestionControl.BLOCK)) for r in self.s.robots}
             stack.enter_context(self.session.declare_subscriber(keys.every("pose"), on_pose))
+            stack.enter_context(self.session.liveliness().declare_token(keys.alive("world", "sense")))  # for swarm status
             next_status = time.monotonic() + self.s.status_every
             while not stop.wait(self.s.period):
                 now = time.time()

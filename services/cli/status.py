@@ -1,0 +1,62 @@
+"""``swarm status``: who is alive in the swarm, and how recently each robot's keys carried a message."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import nonneg_float, swarm_name
+
+NAME = "status"
+HELP = "who is alive in the swarm (liveliness: robot, role) and each robot's message rates; a health check"
+DESCRIPTION = (
+    "Connect to a router (default tcp/127.0.0.1:7447, as a client), list every liveliness token (robot, role: agent, "
+    "gateway, simulator under robot 'world', ...) and listen for --window seconds to give each robot's message rate "
+    "per key kind and the age of its last message. Exit status 0 when the router answers (and every --expect is "
+    "alive), 1 when no router answers or an expected process is missing: usable as a container health check."
+)
+
+
+def _expected(text: str) -> str:
+    parts = text.split("/")
+    if len(parts) not in (2, 3) or not all(parts):
+        raise argparse.ArgumentTypeError(f"expected ROBOT/ROLE (e.g. r0/agent, world/simulator) or SWARM/ROBOT/ROLE, got {text!r}")
+    return text
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.zenoh_config import add_zenoh_arguments
+
+    p.add_argument("--swarm", type=swarm_name, metavar="NAME", help="only this swarm (default: every swarm on the router)")
+    p.add_argument("--window", type=nonneg_float, default=1.0, help="listen this long for the message rates [s] (default 1; 0: tokens only)")
+    p.add_argument("--expect", type=_expected, action="append", default=[], metavar="ROBOT/ROLE",
+                   help="exit 1 unless this process is alive, e.g. r0/agent or world/simulator (repeatable)")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="print nothing; the exit status only")
+    add_zenoh_arguments(p, default_mode="client")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from services.config.runtime import EXIT_INCOMPLETE, EXIT_OK, session
+    from services.config.zenoh_config import ZenohSetupError, options_from_args
+    from services.ops.status import StatusBoard, format_board, survey
+
+    opts = options_from_args(args)
+    if not opts.connect and not opts.config_file:
+        opts = type(opts)(opts.mode, ("tcp/127.0.0.1:7447",), opts.listen, opts.config_file, opts.scouting, opts.extra)
+    board = StatusBoard(args.swarm)
+    try:
+        with session(opts) as sess:
+            survey(sess, board, args.window)
+            now = time.monotonic()
+    except ZenohSetupError as exc:
+        if not args.quiet:
+            print(f"swarm status: {exc}")
+        return EXIT_INCOMPLETE
+    missing = board.missing(args.expect)
+    if not args.quiet:
+        print(f"router at {', '.join(opts.connect) or 'the configured endpoints'} answered")
+        print(format_board(board, args.window, now))
+        if missing:
+            print(f"not alive: {', '.join(missing)}")
+    return EXIT_INCOMPLETE if missing else EXIT_OK

@@ -1,0 +1,1 @@
+"""Operating a swarm: who is alive on the bus (``swarm status``), and (next) compose files, certificates, access control."""
