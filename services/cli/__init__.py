@@ -43,6 +43,7 @@ COMMANDS = (
     "experiment",
     "check_condition",
     "status",
+    "compose",
     "schema",
 )
 

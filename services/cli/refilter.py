@@ -11,7 +11,8 @@ NAME = "refilter"
 HELP = "re-run a recording's readings through other filters, side by side"
 DESCRIPTION = (
     "Run the agent core offline over each robot's recorded readings and odometry for every variant, "
-    "and report each variant's estimate error against the recorded poses and its commands against the recorded ones."
+    "and report each variant's estimate error against the recorded poses and its commands against the recorded ones. "
+    "A tracked or mixed run, whose odometry, readings and poses carry different clocks, is aligned on the recorder's receive times."
 )
 
 

@@ -46,14 +46,37 @@ def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[
     keep = np.ones(grid.shape, bool)
     cols = []
     for v in per.values():
-        t = v[:, 0]
-        right = np.clip(np.searchsorted(t, grid, side="left"), 1, t.size - 1) if t.size > 1 else np.zeros(grid.shape, int)
-        exact = np.isin(grid, t)
-        keep &= exact | (t[right] - t[right - 1] <= gap + 1e-12)
-        theta = wrap_angle(np.interp(grid, t, np.unwrap(v[:, 3])))
-        cols.append(np.stack([np.interp(grid, t, v[:, 1]), np.interp(grid, t, v[:, 2]), theta], axis=-1))
+        p, ok = poses_at(v, grid, gap)
+        keep &= ok
+        cols.append(p)
     poses = np.stack(cols, axis=1)
     return grid[keep], poses[keep], int((~keep).sum()), step
+
+
+def poses_at(rows: NDArray, times: NDArray, max_gap: float) -> tuple[NDArray, NDArray]:
+    """One robot's pose at given instants: (poses (M, 3) [m, m, rad], ok (M,) bool).
+
+    rows: (T_i, 4) of (t [s], x [m], y [m], theta [rad]), sorted by t; times: (M,) [s], any order.
+    x and y are interpolated linearly, theta along the shorter arc. An instant outside the robot's
+    span (before its first or after its last pose) or inside a gap between two poses longer than
+    ``max_gap`` [s] is not known: its row is NaN and its ok False (a gap is never interpolated across;
+    an instant equal to a pose's time is known whatever the gaps around it).
+    """
+    rows = np.asarray(rows, dtype=float).reshape(-1, 4)
+    times = np.asarray(times, dtype=float)
+    if rows.shape[0] == 0:
+        return np.full((times.size, 3), np.nan), np.zeros(times.shape, bool)
+    t = rows[:, 0]
+    right = np.clip(np.searchsorted(t, times, side="left"), 1, t.size - 1) if t.size > 1 else np.zeros(times.shape, int)
+    exact = np.isin(times, t)
+    # the span, with the slack of a grid computed from it (align_poses: floor(... + 1e-9) and rounding)
+    slack = 1e-9 * max_gap + 4 * float(np.spacing(max(abs(t[0]), abs(t[-1]))))
+    inside = (times >= t[0] - slack) & (times <= t[-1] + slack)
+    ok = inside & (exact | (t[right] - t[right - 1] <= max_gap + 1e-12))
+    theta = wrap_angle(np.interp(times, t, np.unwrap(rows[:, 3])))
+    poses = np.stack([np.interp(times, t, rows[:, 1]), np.interp(times, t, rows[:, 2]), theta], axis=-1)
+    poses[~ok] = np.nan
+    return poses, ok
 
 
 def poses_from_recording(path: Path, recover: bool = False, notes: list[str] | None = None) -> tuple[list[str], NDArray, NDArray]:

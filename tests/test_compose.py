@@ -1,0 +1,66 @@
+"""``swarm compose``: the generated compose file's shape, and the shipped deploy/compose.yaml kept equal to it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+from services.config.scenario import decode_scenario
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+SWARM = [sys.executable, "-m", "services.cli"]
+
+
+def generate(tmp_path: Path, *flags: str) -> dict:
+    p = subprocess.run([*SWARM, "compose", "--out", str(tmp_path), *flags], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    return yaml.safe_load((tmp_path / "compose.yaml").read_text())
+
+
+def test_one_service_per_process_with_unique_robots_health_checks_and_restart_policies(tmp_path: Path) -> None:
+    doc = generate(tmp_path, "--robots", "6", "--record", "--realtime", "--seed", "3")
+    services = doc["services"]
+    agents = sorted(k for k in services if k.startswith("agent-"))
+    assert agents == [f"agent-r{i}" for i in range(6)]
+    robots = [services[a]["command"][services[a]["command"].index("--robot") + 1] for a in agents]
+    assert len(set(robots)) == 6
+    assert set(services) == {"router", "simulator", "recorder", *agents}
+    for name, svc in services.items():
+        assert svc["image"] == "bayesian-rendezvous/swarm:latest"
+        test = svc["healthcheck"]["test"]
+        assert test[:3] == ["CMD", "swarm", "status"] and "tcp/router:7447" in test
+        if name != "router":
+            cmd = svc["command"]
+            assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447" and cmd[cmd.index("--mode") + 1] == "client"
+            assert svc["depends_on"]["router"]["condition"] == "service_healthy"
+    assert services["agent-r4"]["healthcheck"]["test"][-2:] == ["--expect", "r4/agent"]
+    assert services["router"]["restart"] == "unless-stopped"
+    assert services["agent-r0"]["restart"] == "on-failure"
+    assert services["simulator"]["restart"] == "no" and services["recorder"]["restart"] == "no"  # a YAML 'no', quoted
+    assert "--realtime" in services["simulator"]["command"] and "--clock realtime" in " ".join(services["agent-r0"]["command"])
+    assert services["simulator"]["depends_on"]["recorder"]["condition"] == "service_healthy"
+    scn = decode_scenario((tmp_path / "compose-config" / "scenario.toml").read_text())
+    assert scn.world.robots == 6 and scn.seed == 3 and scn.runs == 1
+    assert (tmp_path / "recordings").stat().st_mode & 0o777 == 0o777
+    assert "tcp/0.0.0.0:7447" in (tmp_path / "compose-config" / "router.json5").read_text()
+
+
+def test_the_zenohd_router_variant(tmp_path: Path) -> None:
+    doc = generate(tmp_path, "--robots", "2", "--router", "zenohd")
+    router = doc["services"]["router"]
+    assert router["image"].startswith("bayesian-rendezvous/zenohd:") and router["command"] == ["-c", "/config/router.json5"]
+    assert doc["services"]["agent-r0"]["depends_on"]["router"]["condition"] == "service_started"
+
+
+def test_the_shipped_compose_file_is_what_the_generator_writes(tmp_path: Path) -> None:
+    generate(tmp_path, "--robots", "4")
+    for rel in ("compose.yaml", "compose-config/scenario.toml", "compose-config/router.json5"):
+        assert (DEPLOY / rel).read_text() == (tmp_path / rel).read_text(), f"deploy/{rel} is stale: run swarm compose --robots 4 --out deploy"
+
+
+def test_compose_refuses_what_it_cannot_write(tmp_path: Path) -> None:
+    p = subprocess.run([*SWARM, "compose", "--robots", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "robots" in p.stderr and p.stderr.count("\n") == 1, p.stderr
