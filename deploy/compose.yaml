@@ -8,13 +8,13 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    restart: unless-stopped
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet]
+      test: [CMD, swarm, status, --connect, 'tcp/127.0.0.1:7447', --window, '0', --quiet]
       interval: 5s
       timeout: 10s
       retries: 6
       start_period: 60s
+    restart: unless-stopped
     stop_grace_period: 10s
   simulator:
     image: bayesian-rendezvous/swarm:latest
@@ -23,8 +23,6 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    depends_on:
-      router: {condition: service_healthy}
     restart: 'no'
     healthcheck:
       test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, world/simulator]
@@ -33,6 +31,8 @@ services:
       retries: 6
       start_period: 60s
     stop_grace_period: 10s
+    depends_on:
+      router: {condition: service_healthy}
   agent-r0:
     image: bayesian-rendezvous/swarm:latest
     command: [agent, --robot, r0, --scenario, /config/scenario.toml, --controller, bayesian, --clock, lockstep, --mode, client,
@@ -40,8 +40,6 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    depends_on:
-      router: {condition: service_healthy}
     restart: on-failure
     healthcheck:
       test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r0/agent]
@@ -50,6 +48,8 @@ services:
       retries: 6
       start_period: 60s
     stop_grace_period: 10s
+    depends_on:
+      router: {condition: service_healthy}
   agent-r1:
     image: bayesian-rendezvous/swarm:latest
     command: [agent, --robot, r1, --scenario, /config/scenario.toml, --controller, bayesian, --clock, lockstep, --mode, client,
@@ -57,8 +57,6 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    depends_on:
-      router: {condition: service_healthy}
     restart: on-failure
     healthcheck:
       test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r1/agent]
@@ -67,6 +65,8 @@ services:
       retries: 6
       start_period: 60s
     stop_grace_period: 10s
+    depends_on:
+      router: {condition: service_healthy}
   agent-r2:
     image: bayesian-rendezvous/swarm:latest
     command: [agent, --robot, r2, --scenario, /config/scenario.toml, --controller, bayesian, --clock, lockstep, --mode, client,
@@ -74,8 +74,6 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    depends_on:
-      router: {condition: service_healthy}
     restart: on-failure
     healthcheck:
       test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r2/agent]
@@ -84,6 +82,8 @@ services:
       retries: 6
       start_period: 60s
     stop_grace_period: 10s
+    depends_on:
+      router: {condition: service_healthy}
   agent-r3:
     image: bayesian-rendezvous/swarm:latest
     command: [agent, --robot, r3, --scenario, /config/scenario.toml, --controller, bayesian, --clock, lockstep, --mode, client,
@@ -91,8 +91,6 @@ services:
     volumes:
     - {type: bind, source: ./compose-config, target: /config, read_only: true}
     environment: {PYTHONUNBUFFERED: '1'}
-    depends_on:
-      router: {condition: service_healthy}
     restart: on-failure
     healthcheck:
       test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r3/agent]
@@ -101,3 +99,5 @@ services:
       retries: 6
       start_period: 60s
     stop_grace_period: 10s
+    depends_on:
+      router: {condition: service_healthy}

@@ -31,7 +31,7 @@ def test_one_service_per_process_with_unique_robots_health_checks_and_restart_po
     for name, svc in services.items():
         assert svc["image"] == "bayesian-rendezvous/swarm:latest"
         test = svc["healthcheck"]["test"]
-        assert test[:3] == ["CMD", "swarm", "status"] and "tcp/router:7447" in test
+        assert test[:3] == ["CMD", "swarm", "status"] and ("tcp/router:7447" if name != "router" else "tcp/127.0.0.1:7447") in test
         if name != "router":
             cmd = svc["command"]
             assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447" and cmd[cmd.index("--mode") + 1] == "client"
@@ -59,6 +59,21 @@ def test_the_shipped_compose_file_is_what_the_generator_writes(tmp_path: Path) -
     generate(tmp_path, "--robots", "4")
     for rel in ("compose.yaml", "compose-config/scenario.toml", "compose-config/router.json5"):
         assert (DEPLOY / rel).read_text() == (tmp_path / rel).read_text(), f"deploy/{rel} is stale: run swarm compose --robots 4 --out deploy"
+
+
+def test_two_hosts_a_router_each_linked_agents_alternate(tmp_path: Path) -> None:
+    doc = generate(tmp_path, "--robots", "4", "--hosts", "2", "--realtime")
+    s = doc["services"]
+    assert set(doc["networks"]) == {"host0", "host1", "link"}
+    assert s["router-0"]["networks"] == ["host0", "link"] and s["router-1"]["networks"] == ["host1", "link"]
+    assert s["simulator"]["networks"] == ["host0"]
+    for i in range(4):
+        agent = s[f"agent-r{i}"]
+        assert agent["networks"] == [f"host{i % 2}"]
+        assert agent["command"][agent["command"].index("--connect") + 1] == f"tcp/router-{i % 2}:7447"
+    linked = (tmp_path / "compose-config" / "router-1.json5").read_text()
+    assert 'connect: { endpoints: ["tcp/router-0:7447"] }' in linked
+    assert "connect" not in (tmp_path / "compose-config" / "router-0.json5").read_text().replace("clients reach", "")
 
 
 def test_compose_refuses_what_it_cannot_write(tmp_path: Path) -> None:

@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true", help="real-time clocks instead of lockstep")
     p.add_argument("--record", action="store_true", help="add the recorder: OUT/recordings/run.mcap")
     p.add_argument("--secure", action="store_true", help="TLS, authentication and access control (not available yet)")
+    p.add_argument("--hosts", type=positive_int, default=1,
+                   help="spread the swarm over H hosts (H Docker networks): a router per host, linked to the first; agents alternate")  # fmt: skip
     p.add_argument("--router", choices=ROUTERS, default="swarm", help="the router: swarm router (default) or zenohd")
     p.add_argument("--image", default=IMAGE, help=f"the project's image (default {IMAGE})")
     p.add_argument("--zenohd-image", default=ZENOHD_IMAGE, help=f"with --router zenohd (default {ZENOHD_IMAGE})")
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = ComposeSettings(
             scenario=scn, controller=args.controller, realtime=args.realtime, record=args.record, secure=args.secure,
-            router=args.router, swarm=args.swarm, image=args.image, zenohd_image=args.zenohd_image,
+            router=args.router, swarm=args.swarm, image=args.image, zenohd_image=args.zenohd_image, hosts=args.hosts,
         )  # fmt: skip
     except ValueError as exc:
         raise CLIError(str(exc)) from None

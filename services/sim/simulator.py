@@ -392,6 +392,8 @@ class Simulator:
             log.warning("agent %s left before step %d: its robot stops", gone, step)
             if gone not in self.dropped:
                 self.dropped.append(gone)
+        for back in sorted((alive - self._seen) & set(self.dropped)):
+            log.warning("agent %s rejoined at step %d: its robot drives again (the run stays incomplete)", back, step)
         self._seen = set(alive)
 
     def _lockstep_step(self, step: int, clock, stop: threading.Event) -> None:
