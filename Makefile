@@ -26,8 +26,10 @@ sim: $(STAMP)
 mcap-check:
 	$(CARGO) build --release --locked --quiet --manifest-path tests/mcap_rs/Cargo.toml --target-dir $(MCAP_CHECK_DIR)
 
-test: $(STAMP) mcap-check
-	SWARM_MCAP_CHECK=$(MCAP_CHECK) $(BIN)/python -m pytest -q
+# the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
+# container images are built by the tests that use them (make image, make zenohd-image: cached layers)
+test: $(STAMP) mcap-check zenohd
+	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q
 
 experiment: $(STAMP)
 	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories
@@ -42,3 +44,51 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) out
+
+# The container image (deploy/Dockerfile): on this machine there is no registry to pull from, so
+# the base is a local debootstrap image, built once and kept in the engine; the wheels come from
+# the host (dependencies cached under $(CACHE)/wheelhouse), so the build itself needs no index.
+# On the internet: make image BASE_IMAGE=python:3.11-slim (and no base-image step is needed).
+VERSION := $(shell sed -n 's/^version *= *"\(.*\)"/\1/p' pyproject.toml)
+IMAGE ?= bayesian-rendezvous/swarm
+BASE_IMAGE ?= bayesian-rendezvous/base:bookworm-py311
+IMAGE_CONTEXT := $(CACHE)/image-context
+ZENOHD_VERSION := 1.10.2
+ZENOHD_ROOT := $(CACHE)/zenohd-$(ZENOHD_VERSION)
+ZENOHD := $(ZENOHD_ROOT)/bin/zenohd
+
+.PHONY: base-image wheelhouse image zenohd zenohd-image
+
+base-image:
+	@case "$(BASE_IMAGE)" in bayesian-rendezvous/base:*) deploy/base-image.sh "$(BASE_IMAGE)";; esac
+
+wheelhouse: | $(BIN)/python
+	PYTHON=$(BIN)/python deploy/wheelhouse.sh $(IMAGE_CONTEXT)
+
+# The build stages are tagged too ($(IMAGE)-build:runtime and :project; deps is their parent), so
+# that pruning the images a rebuild replaced (untagged now, ours by their labels) keeps the layer
+# cache: rebuilds do not fill the disk.
+IMAGE_BUILD = docker build --force-rm -f deploy/Dockerfile --build-arg BASE=$(BASE_IMAGE)
+image: base-image wheelhouse
+	@start=$$(date +%s); \
+	$(IMAGE_BUILD) --target runtime -t $(IMAGE)-build:runtime $(IMAGE_CONTEXT) && \
+	$(IMAGE_BUILD) --target project -t $(IMAGE)-build:project $(IMAGE_CONTEXT) && \
+	$(IMAGE_BUILD) --build-arg VERSION=$(VERSION) -t $(IMAGE):$(VERSION) -t $(IMAGE):latest $(IMAGE_CONTEXT) && \
+	docker image prune --force --filter label=org.opencontainers.image.title=bayesian-rendezvous-swarm >/dev/null && \
+	docker image prune --force --filter label=bayesian-rendezvous.stage=build >/dev/null && \
+	echo "image: $(IMAGE):$(VERSION) and :latest on $(BASE_IMAGE), $$(docker image inspect -f '{{.Size}}' $(IMAGE):latest | awk '{printf "%.0f MB", $$1/1e6}'), built in $$(( $$(date +%s) - start )) s"
+
+# the standalone Zenoh router, a one-time build kept outside the clone
+zenohd: $(ZENOHD)
+
+$(ZENOHD):
+	$(CARGO) install zenohd --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
+
+# zenohd in a container (swarm compose --router zenohd): the binary above on the same base
+ZENOHD_IMAGE ?= bayesian-rendezvous/zenohd:$(ZENOHD_VERSION)
+zenohd-image: zenohd base-image
+	@mkdir -p $(CACHE)/zenohd-context && cp $(ZENOHD) $(CACHE)/zenohd-context/zenohd && \
+	docker build --force-rm -q -f deploy/zenohd.Dockerfile --build-arg BASE=$(BASE_IMAGE) --build-arg VERSION=$(ZENOHD_VERSION) \
+		-t $(ZENOHD_IMAGE) $(CACHE)/zenohd-context >/dev/null && \
+	docker image prune --force --filter label=org.opencontainers.image.title=bayesian-rendezvous-zenohd >/dev/null && \
+	echo "zenohd-image: $(ZENOHD_IMAGE), $$(docker image inspect -f '{{.Size}}' $(ZENOHD_IMAGE) | awk '{printf "%.0f MB", $$1/1e6}')"

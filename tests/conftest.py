@@ -130,3 +130,19 @@ def module_procs() -> Iterator[Procs]:
         yield owner
     finally:
         owner.cleanup()
+
+
+@pytest.fixture(scope="session")
+def image() -> dict[str, object]:
+    """The project's image, built as `make image` builds it, once per session: build time, output, inspection."""
+    from tests.docker_env import IMAGE, make_image
+
+    return make_image("image", IMAGE)
+
+
+@pytest.fixture(scope="session")
+def zenohd_image(image: dict[str, object]) -> dict[str, object]:
+    """zenohd's image (`make zenohd-image`), for compose files with --router zenohd."""
+    from tests.docker_env import ZENOHD_IMAGE, make_image
+
+    return make_image("zenohd-image", ZENOHD_IMAGE)
