@@ -76,6 +76,23 @@ def test_two_hosts_a_router_each_linked_agents_alternate(tmp_path: Path) -> None
     assert "connect" not in (tmp_path / "compose-config" / "router-0.json5").read_text().replace("clients reach", "")
 
 
+def test_secure_every_process_is_an_identity_of_its_own(tmp_path: Path) -> None:
+    doc = generate(tmp_path, "--robots", "3", "--secure", "--record")
+    s = doc["services"]
+    assert s["router"]["command"][:3] == ["router", "--zenoh-config", "/config/secure/router.json5"]
+    for name, identity in [("simulator", "simulator"), ("recorder", "recorder"), ("agent-r0", "r0"), ("agent-r2", "r2")]:
+        cmd = s[name]["command"]
+        assert cmd[cmd.index("--zenoh-config") + 1] == f"/config/secure/clients/{identity}.json5", cmd
+        assert "--connect" not in cmd and "--mode" not in cmd  # TLS endpoint and client mode come from the identity's file
+        assert "/config/secure/clients/status.json5" in s[name]["healthcheck"]["test"]
+    secure = tmp_path / "compose-config" / "secure"
+    router = (secure / "router.json5").read_text()
+    assert '"default_permission": "deny"' in router and "swarm/compose/r2/cmd_vel" in router and "tls/0.0.0.0:7447" in router
+    assert (secure / "keys" / "r1-key.pem").is_file() and (secure / "clients" / "r1.json5").is_file()
+    r1 = (secure / "clients" / "r1.json5").read_text()
+    assert "tls/router:7447" in r1 and '"user": "r1"' in r1
+
+
 def test_compose_refuses_what_it_cannot_write(tmp_path: Path) -> None:
     p = subprocess.run([*SWARM, "compose", "--robots", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "robots" in p.stderr and p.stderr.count("\n") == 1, p.stderr

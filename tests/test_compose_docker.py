@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from services.record.mcap_io import read_records
-from tests.docker_env import docker, in_ci
+from tests.docker_env import IMAGE, docker, in_ci
 
 SWARM = [sys.executable, "-m", "services.cli"]
 
@@ -242,3 +242,24 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     with capsys.disabled():
         print(f"\n{router} routers, two hosts cut apart for {healed - cut:.1f} s: twists from the far host back {back - healed:.1f} s after the heal; "
               f"RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m")
+
+
+def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, image, tmp_path: Path, capsys) -> None:
+    """--secure: mutual TLS, a password per identity and the generated access rules; the swarm still
+    converges, and a container without the swarm's credentials on the same network gets nowhere."""
+    p = project("--robots", "4", "--record", "--duration", "400", "--secure")
+    p.up()
+    p.wait_for("all 4 agents are up", 180)
+    network = f"{p.name}_default"
+    stranger = f"{p.name}-stranger"
+    try:
+        plain = docker("run", "--rm", "--name", stranger, "--network", network, IMAGE, "status", "--connect", "tcp/router:7447", "--window", "0", timeout=120)
+    finally:
+        docker("rm", "--force", stranger)
+    assert plain.returncode == 1 and "cannot open a zenoh client session" in plain.stdout, plain.stdout + plain.stderr
+    rc = p.wait(400)
+    assert rc == 0, p.text()[-6000:]
+    rmse = analyze(p.dir / "recordings" / "run.mcap", tmp_path / "analysis")
+    assert rmse[-1, 1] < 0.3, f"final RMSE {rmse[-1, 1]:.2f} m"
+    with capsys.disabled():
+        print(f"\nsecure compose swarm of 4: RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m; a plain-tcp stranger refused")

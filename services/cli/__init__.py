@@ -44,6 +44,8 @@ COMMANDS = (
     "check_condition",
     "status",
     "compose",
+    "certs",
+    "secure_config",
     "schema",
 )
 

@@ -23,14 +23,14 @@ class ZenohSetupError(RuntimeError):
 
 @dataclass(frozen=True)
 class ZenohOptions:
-    mode: str = "peer"
+    mode: str | None = "peer"  # None: the configuration file's (``--zenoh-config`` without ``--mode``)
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     scouting: bool = False
     extra: tuple[tuple[str, str], ...] = field(default=())
 
-    def with_mode(self, mode: str) -> "ZenohOptions":
+    def with_mode(self, mode: str | None) -> "ZenohOptions":
         return ZenohOptions(mode, self.connect, self.listen, self.config_file, self.scouting, self.extra)
 
 
@@ -38,7 +38,9 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "peer") 
     g = p.add_argument_group("zenoh")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable)")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode, help=f"zenoh session mode (default {default_mode})")
+    g.add_argument("--mode", choices=("peer", "client", "router"),
+                   help=f"zenoh session mode (default: the --zenoh-config file's, else {default_mode})")  # fmt: skip
+    p.set_defaults(zenoh_default_mode=default_mode)
     g.add_argument("--zenoh-config", metavar="FILE.json5", help="zenohd-style configuration file; the flags above override it")
     g.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", help="raw config entry, e.g. transport/link/tx/lease:3000 (repeatable)")
@@ -52,7 +54,8 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
             raise ZenohSetupError(f"--cfg expects KEY:VALUE, got {item!r}")
         extra.append((key, value))
     return ZenohOptions(
-        mode=args.mode,
+        # a configuration file's mode stands unless --mode is given: a secure client file says client
+        mode=args.mode or (None if args.zenoh_config else args.zenoh_default_mode),
         connect=tuple(args.connect),
         listen=tuple(args.listen),
         config_file=args.zenoh_config,
@@ -79,7 +82,8 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     else:
         conf = zenoh.Config()
     try:
-        conf.insert_json5("mode", json.dumps(opts.mode))
+        if opts.mode is not None:
+            conf.insert_json5("mode", json.dumps(opts.mode))
         if opts.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
         if opts.listen:
@@ -100,7 +104,7 @@ def open_session(opts: ZenohOptions, wait_connected: float = 3.0) -> zenoh.Sessi
         session = zenoh.open(conf)
     except Exception as exc:
         where = ", ".join(opts.connect) or ", ".join(opts.listen) or "the configured endpoints"
-        raise ZenohSetupError(f"cannot open a zenoh {opts.mode} session ({where}): {_first_line(exc)}") from None
+        raise ZenohSetupError(f"cannot open a zenoh {opts.mode or 'configured'} session ({where}): {_first_line(exc)}") from None
     if opts.connect and opts.mode != "router":
         deadline = time.monotonic() + wait_connected
         while not connected(session):

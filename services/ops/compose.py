@@ -27,6 +27,7 @@ RECORDINGS = "recordings"
 IMAGE = "bayesian-rendezvous/swarm:latest"
 ZENOHD_IMAGE = "bayesian-rendezvous/zenohd:1.10.2"
 ROUTERS = ("swarm", "zenohd")
+CONTAINER_UID = 10001  # the images' user (deploy/Dockerfile, deploy/zenohd.Dockerfile)
 
 
 @dataclass
@@ -52,8 +53,8 @@ class ComposeSettings:
             raise ValueError(f"hosts must be between 1 and the number of robots, not {self.hosts}")
         if self.router not in ROUTERS:
             raise ValueError(f"router must be one of {', '.join(ROUTERS)}, not {self.router!r}")
-        if self.secure:
-            raise ValueError("--secure is not available yet: the TLS, authentication and access-control configs are not generated")
+        if self.secure and self.hosts > 1:
+            raise ValueError("--secure spans one host for now: the linked routers' credentials and rules are not generated")
 
 
 def router_config(connect: str | None = None) -> str:
@@ -88,8 +89,16 @@ class _Dumper(yaml.SafeDumper):
         return True
 
 
-def _status_check(*expect: str, interval: str = "15s", router: str = "router") -> dict:
-    cmd = ["CMD", "swarm", "status", "--connect", f"tcp/{router}:{ROUTER_PORT}", "--window", "0", "--quiet"]
+SECURE = "secure"  # under compose-config/: the CA, certificates, keys, passwords, router and client configs
+
+
+def _identity_config(name: str) -> str:
+    return f"/config/{SECURE}/clients/{name}.json5"
+
+
+def _status_check(*expect: str, interval: str = "15s", router: str = "router", secure: bool = False) -> dict:
+    where = ["--zenoh-config", _identity_config("status")] if secure else ["--connect", f"tcp/{router}:{ROUTER_PORT}"]
+    cmd = ["CMD", "swarm", "status", *where, "--window", "0", "--quiet"]
     for e in expect:
         cmd += ["--expect", e]
     # each check is a fresh interpreter (about 0.3 s of CPU): every 15 s, but every 5 s where a service waits on it
@@ -104,8 +113,13 @@ def compose_document(s: ComposeSettings) -> dict:
     env = {"PYTHONUNBUFFERED": "1", **s.extra_env}
     multi = s.hosts > 1
 
-    def client(host: int) -> list[str]:
+    def client(host: int, identity: str) -> list[str]:
+        if s.secure:  # TLS with the identity's certificate, its password, client mode: all in its file
+            return ["--zenoh-config", _identity_config(identity), "--swarm", s.swarm, "--log-level", s.log_level]
         return ["--mode", "client", "--connect", f"tcp/{routers[host]}:{ROUTER_PORT}", "--swarm", s.swarm, "--log-level", s.log_level]
+
+    def check(*expect: str, interval: str = "15s", host: int = 0) -> dict:
+        return _status_check(*expect, interval=interval, router=routers[host], secure=s.secure)
 
     def placed(svc: dict, host: int, router_ready: str) -> dict:
         svc["depends_on"] = {routers[host]: {"condition": router_ready}}
@@ -116,7 +130,7 @@ def compose_document(s: ComposeSettings) -> dict:
     services: dict[str, dict] = {}
     router_ready = "service_started" if s.router == "zenohd" else "service_healthy"  # the zenohd image has no swarm status
     for k, name in enumerate(routers):
-        cfg_file = f"/config/{name}.json5"
+        cfg_file = f"/config/{SECURE}/router.json5" if s.secure else f"/config/{name}.json5"
         if s.router == "zenohd":
             router: dict = {"image": s.zenohd_image, "command": ["-c", cfg_file], "volumes": [config]}
         else:
@@ -125,7 +139,7 @@ def compose_document(s: ComposeSettings) -> dict:
                 "command": ["router", "--zenoh-config", cfg_file, "--log-level", s.log_level],
                 "volumes": [config],
                 "environment": env,
-                "healthcheck": _status_check(interval="5s", router="127.0.0.1"),
+                "healthcheck": _status_check(interval="5s", router="127.0.0.1") if not s.secure else check(interval="5s"),
             }
         router["restart"] = "unless-stopped"
         router["stop_grace_period"] = "10s"
@@ -137,21 +151,21 @@ def compose_document(s: ComposeSettings) -> dict:
     services["simulator"] = placed({
         "image": s.image,
         "command": ["simulator", "--scenario", "/config/scenario.toml", "--controller", s.controller, *clock,
-                    "--wait-agents", f"{s.wait_agents:g}", *client(0)],
+                    "--wait-agents", f"{s.wait_agents:g}", *client(0, "simulator")],
         "volumes": [config],
         "environment": env,
         "restart": "no",
-        "healthcheck": _status_check("world/simulator", router=routers[0]),
+        "healthcheck": check("world/simulator"),
         "stop_grace_period": "10s",
     }, 0, router_ready)  # fmt: skip
     if s.record:
         services["recorder"] = placed({
             "image": s.image,
-            "command": ["record", "/recordings/run.mcap", *client(0)],
+            "command": ["record", "/recordings/run.mcap", *client(0, "recorder")],
             "volumes": [config, {"type": "bind", "source": f"./{RECORDINGS}", "target": "/recordings"}],
             "environment": env,
             "restart": "no",  # a restarted recorder would start its file again: a lost recorder is a lost recording, said by its exit
-            "healthcheck": _status_check("world/recorder", interval="5s", router=routers[0]),
+            "healthcheck": check("world/recorder", interval="5s"),
             "stop_grace_period": "20s",  # it closes the file (summary and index) on SIGTERM
         }, 0, router_ready)  # fmt: skip
         services["simulator"]["depends_on"]["recorder"] = {"condition": "service_healthy"}
@@ -160,17 +174,38 @@ def compose_document(s: ComposeSettings) -> dict:
         services[f"agent-{r}"] = placed({
             "image": s.image,
             "command": ["agent", "--robot", r, "--scenario", "/config/scenario.toml", "--controller", s.controller,
-                        "--clock", "realtime" if s.realtime else "lockstep", *client(h)],
+                        "--clock", "realtime" if s.realtime else "lockstep", *client(h, r)],
             "volumes": [config],
             "environment": env,
             "restart": "on-failure",  # a crashed agent comes back and rejoins; one stopped by the run's end does not
-            "healthcheck": _status_check(f"{r}/agent", router=routers[h]),
+            "healthcheck": check(f"{r}/agent", host=h),
             "stop_grace_period": "10s",
         }, h, router_ready)  # fmt: skip
     doc: dict = {"services": services}  # no top-level name: docker-compose 1.x refuses it (the project is the folder, or -p)
     if multi:
         doc["networks"] = {**{f"host{k}": {} for k in range(s.hosts)}, "link": {}}
     return doc
+
+
+def _write_secure(s: ComposeSettings, where: Path) -> list[Path]:
+    """A fresh CA, a certificate and a password per identity, the router's rules (from the robot list) and
+    client configs, as the containers see them under /config/secure; readable by the containers' user."""
+    import os
+
+    from services.ops.acl import write_secure_configs
+
+    names = s.scenario.robot_names()
+    services = ("simulator", "status", *(("recorder",) if s.record else ()))
+    written = write_secure_configs(where, s.swarm, names, f"tls/router:{ROUTER_PORT}", services=services, root=f"/config/{SECURE}", force=True)
+    # the keys and passwords are the host user's, mode 0600; the containers run as uid 10001
+    if os.geteuid() == 0:
+        for path in [where, *where.rglob("*")]:
+            os.chown(path, CONTAINER_UID, CONTAINER_UID)
+    else:
+        for path in where.rglob("*"):
+            if path.is_file():
+                path.chmod(0o644)  # a development deployment on one host: a real one hands out each secret alone
+    return list(written.files)
 
 
 def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
@@ -191,6 +226,8 @@ def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
         rec.mkdir(exist_ok=True)
         rec.chmod(0o777)  # the containers' user (uid 10001) writes here, whoever owns the folder on the host
         written.append(rec)
+    if s.secure:
+        written += _write_secure(s, cfg / SECURE)
     doc = compose_document(s)
     header = (
         f"# A simulated swarm of {len(s.scenario.robot_names())} robots ({s.controller}, "
