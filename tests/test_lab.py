@@ -241,23 +241,35 @@ def test_a_mixed_swarm_of_fake_real_and_simulated_robots_converges(procs, tmp_pa
     assert sources == {"r0": "tracker", "r1": "tracker", "r2": "sim", "r3": "sim"}
 
 
-def test_basic_robots_stop_on_stale_readings_and_start_again(procs, tmp_path: Path) -> None:
-    """Irregular sensing, both ways it happens: a tracked robot hidden from the camera for 3 s, and
-    readings lost with probability 0.7. Basic robots stop once every estimate is older than 2 s."""
-    lab = example_on_free_ports(duration=30.0, controller="basic")
-    lab = msgspec.structs.replace(
-        lab, fake=msgspec.structs.replace(lab.fake, hide={"r0": (15.0, 3.0)}), sensing=msgspec.structs.replace(lab.sensing, drop_prob=0.7)
-    )
+def test_basic_robots_stop_on_readings_lost_with_probability_0_7_and_start_again(procs, tmp_path: Path) -> None:
+    """A board that misses readings: Basic robots stop once every estimate is older than 2 s, and go on at the next reading."""
+    lab = example_on_free_ports(duration=25.0, controller="basic")
+    lab = msgspec.structs.replace(lab, sensing=msgspec.structs.replace(lab.sensing, drop_prob=0.7))
     rc, p, out = run_lab(procs, tmp_path, lab)
     assert rc == 0, p.output()
-    agents = {r: last_counters(out / "logs" / f"{r}.log", ": final") for r in ("r0", "r1", "r2", "r3")}
-    for r, c in agents.items():
+    for r in ("r0", "r1", "r2", "r3"):
+        c = last_counters(out / "logs" / f"{r}.log", ": final")
         # counted by each agent: it stood still on stale estimates, and started again on a fresh reading
         assert c["stale stops"] >= 1 and c["restarts"] >= 1 and c["stopped steps"] > 0, (r, c)
-    tracker = last_counters(out / "logs" / "tracker.log", "tracker counters:")
-    assert tracker["lost_robots"] == 1, tracker  # r0, hidden for 90 frames
     sense = last_counters(out / "logs" / "sense.log", "sense counters:")
-    assert sense["stale_poses"] > 0 and sense["dropped"] > sense["readings"], sense
+    assert sense["dropped"] > sense["readings"], sense
+    assert last_counters(out / "logs" / "tracker.log", "tracker counters:")["lost_robots"] == 0
+
+
+def test_a_tracked_robot_hidden_for_3_s_stops_and_starts_again(procs, tmp_path: Path) -> None:
+    """The camera loses r0 for 3 s: no pose, so no reading by or of it (stale poses); its Basic agent's every
+    estimate is older than 2 s before the 3 s are over, so it stops, and a reading after the robot is seen again
+    starts it (the others keep two fresh neighbours: not asserted, a reading may be 2 s apart)."""
+    lab = example_on_free_ports(duration=30.0, controller="basic")
+    lab = msgspec.structs.replace(lab, fake=msgspec.structs.replace(lab.fake, hide={"r0": (15.0, 3.0)}))
+    rc, p, out = run_lab(procs, tmp_path, lab)
+    assert rc == 0, p.output()
+    c = last_counters(out / "logs" / "r0.log", ": final")
+    assert c["stale stops"] >= 1 and c["restarts"] >= 1 and c["stopped steps"] > 0, c
+    tracker = last_counters(out / "logs" / "tracker.log", "tracker counters:")
+    assert tracker["lost_robots"] == 1, tracker  # r0, unseen for 90 frames
+    sense = last_counters(out / "logs" / "sense.log", "sense counters:")
+    assert sense["stale_poses"] > 0 and sense["dropped"] == 0, sense
 
 
 def test_a_lab_process_that_dies_ends_the_run_incomplete(procs, tmp_path: Path) -> None:

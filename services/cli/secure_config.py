@@ -16,8 +16,8 @@ DESCRIPTION = (
     "clock; the simulator, gateways, sense, tracker, recorder, viewer and status get the keys their code uses) and "
     "DIR/clients/NAME.json5 per identity (robot names for the agents, the service names, gateway-ROBOT). Run the router "
     "with zenohd -c DIR/router.json5 or swarm router --zenoh-config DIR/router.json5, and each process with its own "
-    "file: swarm agent --robot r0 --mode client --zenoh-config DIR/clients/r0.json5 (give --mode client: the commands' "
-    "default mode would override the file's). Keys, passwords and client configs are written with mode 0600. "
+    "file: swarm agent --robot r0 --zenoh-config DIR/clients/r0.json5 (the file's client mode stands unless --mode "
+    "is given). Keys, passwords and client configs are written with mode 0600. "
     "--template writes only what can be shipped (router.json5 and the client configs with a placeholder password)."
 )
 
@@ -100,5 +100,5 @@ def run(args: argparse.Namespace) -> int:
     what = "template (no keys, no passwords)" if args.template else "secure deployment"
     print(f"{what} of swarm {args.swarm} in {out}: router.json5, clients/ for {', '.join(w.identities)}")
     print(f"router: zenohd -c {out / 'router.json5'}   (or swarm router --zenoh-config {out / 'router.json5'})")
-    print(f"e.g.    swarm agent --robot {args.robots[0]} --swarm {args.swarm} --mode client --zenoh-config {out / 'clients' / (args.robots[0] + '.json5')}")
+    print(f"e.g.    swarm agent --robot {args.robots[0]} --swarm {args.swarm} --zenoh-config {out / 'clients' / (args.robots[0] + '.json5')}")
     return 0

@@ -34,8 +34,8 @@ a container, since Zenoh resolves the paths in a config from the process's worki
     usrpwd.txt              the router's user:password dictionary (0600)
     certs/, keys/           see services.ops.certs
 
-Run a service with its identity: ``swarm agent --robot r0 --mode client --zenoh-config clients/r0.json5``
-(``--mode client``: the commands' ``--mode`` default, peer, overrides the file's mode).
+Run a service with its identity: ``swarm agent --robot r0 --zenoh-config clients/r0.json5`` (the file's
+client mode stands unless ``--mode`` is given).
 """
 
 from __future__ import annotations
@@ -418,7 +418,7 @@ def write_secure_configs(
         path = out / CLIENTS / f"{name}.json5"
         head = [
             f"{byname[name].what} ({name}) as a client of the swarm's router; its certificate, key and password.",
-            f"e.g. swarm <command> --mode client --zenoh-config {lay.at(CLIENTS, name + '.json5')}",
+            f"e.g. swarm <command> --zenoh-config {lay.at(CLIENTS, name + '.json5')}",
         ]
         if not secrets_too:
             head.append("TEMPLATE: the password is a placeholder; swarm secure-config writes this file with the real one (mode 0600).")
