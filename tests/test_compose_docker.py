@@ -164,7 +164,7 @@ def test_a_compose_swarm_converges_and_every_container_stops_cleanly(project, tm
 
 
 def test_the_router_killed_mid_run_comes_back_and_the_run_resumes(project, capsys) -> None:
-    p = project("--robots", "4", "--duration", "400")
+    p = project("--robots", "4", "--duration", "200")
     p.up()
     p.wait_for("all 4 agents are up", 180)
     time.sleep(3.0)
@@ -181,7 +181,7 @@ def test_the_router_killed_mid_run_comes_back_and_the_run_resumes(project, capsy
 
 
 def test_an_agent_killed_stops_its_robot_and_its_restarted_container_rejoins(project, capsys) -> None:
-    p = project("--robots", "4", "--record", "--duration", "400")
+    p = project("--robots", "4", "--record", "--duration", "200")
     p.up()
     p.wait_for("all 4 agents are up", 180)
     time.sleep(3.0)
@@ -210,7 +210,7 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     second router); the second router is cut off the routers' link for 5 s, in real time."""
     if router == "zenohd":
         request.getfixturevalue("zenohd_image")
-    p = project("--robots", "4", "--hosts", "2", "--realtime", "--record", "--duration", "45", "--router", router)
+    p = project("--robots", "4", "--hosts", "2", "--realtime", "--record", "--duration", "30", "--router", router)
     p.up()
     p.wait_for("all 4 agents are up", 180)
     time.sleep(2.0)
@@ -247,7 +247,7 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
 def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, image, tmp_path: Path, capsys) -> None:
     """--secure: mutual TLS, a password per identity and the generated access rules; the swarm still
     converges, and a container without the swarm's credentials on the same network gets nowhere."""
-    p = project("--robots", "4", "--record", "--duration", "400", "--secure")
+    p = project("--robots", "4", "--record", "--duration", "200", "--secure")
     p.up()
     p.wait_for("all 4 agents are up", 180)
     network = f"{p.name}_default"
