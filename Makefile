@@ -9,7 +9,7 @@ CARGO ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
 MCAP_CHECK_DIR := $(CACHE)/mcap-check
 MCAP_CHECK := $(MCAP_CHECK_DIR)/release/swarm-mcap-check
 
-.PHONY: sim test experiment bench clean mcap-check
+.PHONY: sim test experiment bench clean mcap-check chromium
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,9 +26,14 @@ sim: $(STAMP)
 mcap-check:
 	$(CARGO) build --release --locked --quiet --manifest-path tests/mcap_rs/Cargo.toml --target-dir $(MCAP_CHECK_DIR)
 
+# swarm view's browser test drives Debian's chromium (Playwright with executable_path, no browser download):
+# installed with apt when missing and this is root; else the test skips with the reason (fails under CI=true)
+chromium:
+	@command -v chromium >/dev/null || (test $$(id -u) = 0 && apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium) || true
+
 # the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
 # container images are built by the tests that use them (make image, make zenohd-image: cached layers)
-test: $(STAMP) mcap-check zenohd
+test: $(STAMP) mcap-check zenohd chromium
 	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q
 
 experiment: $(STAMP)
@@ -38,6 +43,7 @@ experiment: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/agent_step.py
 	$(BIN)/python bench/reproduction.py
+	$(BIN)/python bench/sweep.py
 	$(BIN)/python bench/bus.py
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/real.py

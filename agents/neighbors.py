@@ -27,6 +27,8 @@ class Neighbors:
     neighbors: fixed slot order (a scenario's graph), or None to add a neighbour when it is first seen
     (at most ``MAX_NEIGHBORS``). formation_distance [m] per neighbour name, for the formation law.
     reject(reason, detail): told of every reading that is not used (counted in ``stats`` too).
+    core, row: the robot's row of a core shared with other robots (an agent host), whose first
+    ``len(neighbors)`` slots of that row are this robot's; default: a core of its own (a batch of one).
     """
 
     def __init__(
@@ -37,6 +39,8 @@ class Neighbors:
         formation_distance: dict[str, float] | None = None,
         stats: dict[str, int] | None = None,
         reject: Callable[[str, str], None] | None = None,
+        core: AgentCore | None = None,
+        row: int = 0,
     ) -> None:
         names = list(neighbors or [])
         if robot in names:
@@ -47,8 +51,13 @@ class Neighbors:
         self.distance = formation_distance or {}
         self.fixed = neighbors is not None
         self.slots: dict[str, int] = {n: k for k, n in enumerate(names)}
-        dist = np.array([[self.distance.get(n, 0.0) for n in names]]) if cfg.law == "formation" else None
-        self.core = AgentCore(cfg, np.ones((1, len(names)), bool), dist)
+        self.row = row
+        if core is None:
+            dist = np.array([[self.distance.get(n, 0.0) for n in names]]) if cfg.law == "formation" else None
+            core = AgentCore(cfg, np.ones((1, len(names)), bool), dist)
+        elif core.widths[row] != len(names):
+            raise ValueError(f"row {row} of the shared core has {core.widths[row]} slots, robot {robot} {len(names)} neighbours")
+        self.core = core
         self.stats = stats if stats is not None else {}
         for k in COUNTERS:
             self.stats.setdefault(k, 0)
@@ -67,18 +76,20 @@ class Neighbors:
             self.stats["not_neighbor"] += 1
             self._reject("not-a-neighbour", f"reading of {neighbor!r}")
             return None
-        k = self.core.n_slots
+        k = len(self.slots)
         if k >= MAX_NEIGHBORS:
             self.stats["too_many_neighbors"] += 1
             self._reject("too-many-neighbours", f"reading of {neighbor!r}: {k} neighbours already")
             return None
-        self.core.add_slots(1, self.distance.get(neighbor, 0.0))
+        grown = self.core.grow_row(self.row, self.distance.get(neighbor, 0.0))
+        assert grown == k, (grown, k)
         self.slots[neighbor] = k
         log.info("%s: new neighbour %s in slot %d", self.robot, neighbor, k)
         return k
 
     def observations(self, readings: Iterable[Reading]) -> Observations:
-        """One step's readings as observations of agent 0; of two readings of one neighbour the newer wins."""
+        """One step's readings as observations of this robot's row (agent 0 of its own core); of two
+        readings of one neighbour the newer wins."""
         latest: dict[int, Reading] = {}
         for r in readings:
             k = self.slot(r.neighbor)
@@ -92,4 +103,4 @@ class Neighbors:
         self.stats["readings"] += len(latest)
         slots = np.fromiter(latest.keys(), np.intp, len(latest))
         z = np.array([[r.range, r.bearing] for r in latest.values()]).reshape(-1, 2)
-        return Observations(np.zeros(len(slots), np.intp), slots, z)
+        return Observations(np.full(len(slots), self.row, np.intp), slots, z)

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agents.core.agent_step import AgentCore, AgentOutput
 from agents.core.belief import BeliefSummary
 from agents.inbox import LockstepInbox
 from agents.neighbors import Neighbors
@@ -62,21 +63,29 @@ INPUT_POLL = 0.0005  # [s] how often the rings are looked at again while a tick 
 
 
 class AgentNode:
-    """Runs one agent on an open session until ``stop`` is set (or a stop tick arrives in lockstep)."""
+    """Runs one agent on an open session until ``stop`` is set (or a stop tick arrives in lockstep).
 
-    def __init__(self, session: zenoh.Session, s: AgentSettings) -> None:
+    core, row: the robot's row of a core shared with the other robots of an agent host
+    (:class:`agents.host.AgentHost`, which then runs the loop and calls this robot's pieces: :meth:`declare`,
+    :meth:`declare_token`, its rings, inbox and neighbour slots, :meth:`wants_belief`, :meth:`answer`, its
+    status and supervision); default: a core of its own, and :meth:`run`.
+    """
+
+    def __init__(self, session: zenoh.Session, s: AgentSettings, core: AgentCore | None = None, row: int = 0) -> None:
         self.session = session
         self.s = s
         self.keys = Keys(s.swarm)
         self.robot = s.robot
+        self.row = row
         self.rejections = Rejections()
         self.stats = s.stats
         for k in ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow", "answers_repeated", "stale_stops", "stale_restarts", "stopped_steps"):
             self.stats.setdefault(k, 0)
         obs_key = self.keys.obs(self.robot)
         self.neighbors = Neighbors(
-            self.robot, s.agent, s.neighbors, s.formation_distance, self.stats, lambda reason, detail: self.rejections.add(obs_key, reason, detail)
-        )
+            self.robot, s.agent, s.neighbors, s.formation_distance, self.stats, lambda reason, detail: self.rejections.add(obs_key, reason, detail),
+            core=core, row=row,
+        )  # fmt: skip
         self.inbox = LockstepInbox(self.stats)
         self.seq = {"cmd_vel": 0, "belief": 0}
         self._last_seq: dict[str, int] = {}
@@ -96,13 +105,17 @@ class AgentNode:
     def _decode(self, kind: str, key: str, payload: bytes) -> Any:
         msg = CODECS[kind].decode(payload, key, self.rejections, robot=self.robot if kind != "clock" else None)
         if msg is not None:
-            last = self._last_seq.get(kind)
-            if last is not None and msg.seq > last + MAX_SEQ_JUMP:
-                self.stats["seq_jumps"] += 1  # not lost messages: a restarted publisher, or a forged number
-            elif last is not None and msg.seq > last + 1:
-                self.stats["seq_gaps"] += msg.seq - last - 1  # lost or overwritten messages: counted
-            self._last_seq[kind] = msg.seq
+            self.count_seq(kind, msg.seq)
         return msg
+
+    def count_seq(self, kind: str, seq: int) -> None:
+        """Sequence accounting of one message of ``kind`` (a host decodes each tick once and tells every robot)."""
+        last = self._last_seq.get(kind)
+        if last is not None and seq > last + MAX_SEQ_JUMP:
+            self.stats["seq_jumps"] += 1  # not lost messages: a restarted publisher, or a forged number
+        elif last is not None and seq > last + 1:
+            self.stats["seq_gaps"] += seq - last - 1  # lost or overwritten messages: counted
+        self._last_seq[kind] = seq
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         # a Zenoh callback: never blocks, only hands the raw sample over
@@ -126,12 +139,22 @@ class AgentNode:
     def step(self, t: float, odom: Odometry, readings: list[Reading], tick: int | None) -> Twist:
         obs = self.neighbors.observations(readings)
         pose = np.array([[odom.x, odom.y, odom.theta]])
-        want_belief = self.s.belief_every > 0 and self.stats["steps"] % self.s.belief_every == 0
-        out = self.core.step(t, pose, obs, self.s.generator, want_belief=want_belief and self.core.n_slots > 0)
+        want_belief = self.wants_belief()
+        out = self.core.step(t, pose, obs, self.s.generator, want_belief=want_belief)
+        return self.answer(t, out, tick, want_belief)
+
+    def wants_belief(self) -> bool:
+        """Does this step publish the belief (every ``belief_every`` steps, once the robot has a neighbour slot)?
+        Asked after the step's readings are folded into slots (a neighbour first seen counts)."""
+        return self.s.belief_every > 0 and self.stats["steps"] % self.s.belief_every == 0 and len(self.neighbors.slots) > 0
+
+    def answer(self, t: float, out: AgentOutput, tick: int | None, want_belief: bool) -> Twist:
+        """This robot's part of a core step's output (its row): counters, its twist, its belief."""
+        r = self.row
         self.stats["steps"] += 1
-        self._count_stop_and_go(int(out.active[0]) > 0)
-        twist = self._publish_twist(t, float(out.u[0]), float(out.omega[0]), tick)
-        if out.belief is not None:
+        self._count_stop_and_go(int(out.active[r]) > 0)
+        twist = self._publish_twist(t, float(out.u[r]), float(out.omega[r]), tick)
+        if want_belief and out.belief is not None:
             self._publish_belief(t, out.belief)
         return twist
 
@@ -156,18 +179,19 @@ class AgentNode:
         return twist
 
     def _publish_belief(self, t: float, b: BeliefSummary) -> None:
+        r = self.row
         nbs = [
             NeighborBelief(
                 neighbor=name,
-                x=float(b.mean[0, k, 0]),
-                y=float(b.mean[0, k, 1]),
-                cov_xx=float(b.cov[0, k, 0, 0]),
-                cov_xy=float(b.cov[0, k, 0, 1]),
-                cov_yy=float(b.cov[0, k, 1, 1]),
-                ess=float(b.ess[0, k]),
+                x=float(b.mean[r, k, 0]),
+                y=float(b.mean[r, k, 1]),
+                cov_xx=float(b.cov[r, k, 0, 0]),
+                cov_xy=float(b.cov[r, k, 0, 1]),
+                cov_yy=float(b.cov[r, k, 1, 1]),
+                ess=float(b.ess[r, k]),
             )
             for k, name in sorted(self.neighbors.names().items())
-            if b.valid[0, k]
+            if b.valid[r, k]
         ]
         msg = Belief(robot=self.robot, t=t, seq=self.seq["belief"], neighbors=nbs, controller=self.s.agent.controller)
         self.seq["belief"] += 1
@@ -195,26 +219,35 @@ class AgentNode:
         self.clock_queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         with ExitStack() as stack:
             # entered in order, left in reverse: the token goes first, the publishers last
-            self.cmd_pub = stack.enter_context(self.session.declare_publisher(k.cmd_vel(r), congestion_control=zenoh.CongestionControl.BLOCK))
-            self.belief_pub = stack.enter_context(self.session.declare_publisher(k.belief(r)))
-            stack.callback(self._status, final=True)
-            stack.callback(self.publish_zero)
-            self.rings = {
-                kind: stack.enter_context(self.session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL_CAPACITY)))
-                for kind, key in (("obs", k.obs(r)), ("odom", k.odom(r)))
-            }
+            self.declare(stack)
             if lockstep:
                 stack.enter_context(self.session.declare_subscriber(k.clock(), self._on_tick))
                 stack.enter_context(self.session.liveliness().declare_subscriber(k.alive("world", "simulator"), self._on_simulator, history=True))
             # the token goes last: once it is visible, this agent's subscribers exist
-            stack.enter_context(self.session.liveliness().declare_token(k.alive(r, "agent")))
-            log.info("%s: agent up (%s, %s clock)", r, self.s.agent.controller, self.s.clock)
-            self._next_status = time.monotonic() + self.s.status_every
+            self.declare_token(stack)
             if lockstep:
                 self._run_lockstep(stop)
             else:
                 self._run_realtime(stop)
         return 1 if self.orphaned else 0
+
+    def declare(self, stack: ExitStack) -> None:
+        """This robot's publishers, its ring subscribers, and (on the way out) its zero twist and final status."""
+        k, r = self.keys, self.robot
+        self.cmd_pub = stack.enter_context(self.session.declare_publisher(k.cmd_vel(r), congestion_control=zenoh.CongestionControl.BLOCK))
+        self.belief_pub = stack.enter_context(self.session.declare_publisher(k.belief(r)))
+        stack.callback(self._status, final=True)
+        stack.callback(self.publish_zero)
+        self.rings = {
+            kind: stack.enter_context(self.session.declare_subscriber(key, zenoh.handlers.RingChannel(CHANNEL_CAPACITY)))
+            for kind, key in (("obs", k.obs(r)), ("odom", k.odom(r)))
+        }
+
+    def declare_token(self, stack: ExitStack) -> None:
+        """This robot's liveliness token (declared once its subscribers exist), and the "agent up" line."""
+        stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.robot, "agent")))
+        log.info("%s: agent up (%s, %s clock)", self.robot, self.s.agent.controller, self.s.clock)
+        self._next_status = time.monotonic() + self.s.status_every
 
     def _status(self, final: bool = False) -> None:
         now = time.monotonic()

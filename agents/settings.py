@@ -70,3 +70,12 @@ class AgentSettings:
             formation_distance=distance,
             **runtime,
         )
+
+
+def host_groups(robots: list[str], per_process: int) -> dict[str, list[str]]:
+    """Robots split, in order, into agent processes of ``per_process`` robots each (an agent host when more
+    than one: :mod:`agents.host`), each named by its robots: ``r4`` alone, ``r0-r2`` for r0, r1, r2."""
+    if per_process < 1:
+        raise ValueError(f"agents per process must be >= 1, not {per_process}")
+    groups = [robots[i : i + per_process] for i in range(0, len(robots), per_process)]
+    return {(g[0] if len(g) == 1 else f"{g[0]}-{g[-1]}"): g for g in groups}

@@ -18,7 +18,7 @@ import zenoh
 from agents.core.world import pairwise_rmse
 from services.offline.experiment import run_single
 from services.sim.launcher import LaunchSettings, launch
-from services.config.scenario import PROFILES
+from services.config.scenario import PROFILES, WorldSection
 from services.config.zenoh_config import ZenohOptions, make_config
 
 FIG6B = PROFILES["fig6b"]
@@ -34,16 +34,66 @@ def _final_status(log: Path) -> str:
     return lines[-1]
 
 
-def test_lockstep_swarm_of_processes_converges_and_reproduces_the_in_process_run(tmp_path: Path) -> None:
-    scn = _scn(60.0)
-    res = launch(LaunchSettings(scenario=scn, controller="bayesian", out=tmp_path), threading.Event())
-    assert res.poses.shape == (scn.steps + 1, 4, 3)
-    assert res.stats["missing_twists"] == 0 and res.stats["twists"] == 4 * scn.steps
+@pytest.mark.parametrize(("robots", "per_process"), [(4, 1), (6, 1), (6, 3), (6, 6)], ids=["4x1", "6x1", "6-in-2x3", "6-in-1"])
+def test_lockstep_swarm_of_processes_converges_and_reproduces_the_in_process_run(tmp_path: Path, robots: int, per_process: int) -> None:
+    """One agent process per robot, or agent hosts of 3 robots, or every robot in one host: the same run, exactly."""
+    scn = _scn(60.0, world=msgspec.structs.replace(FIG6B.world, robots=robots))
+    res = launch(LaunchSettings(scenario=scn, controller="bayesian", out=tmp_path, agents_per_process=per_process), threading.Event())
+    assert res.poses.shape == (scn.steps + 1, robots, 3)
+    assert res.stats["missing_twists"] == 0 and res.stats["twists"] == robots * scn.steps
     assert res.rmse[-1] < 0.3, res.rmse[-1]
     ref = run_single(scn, "bayesian")
     diff = np.abs(res.poses - ref).max(axis=(1, 2))
     bad = np.flatnonzero(diff > 1e-12)
-    assert bad.size == 0, f"bus run departs from the in-process run at step {bad[0]} by {diff[bad[0]]:.3e} m"
+    assert bad.size == 0, f"bus run ({per_process} per process) departs from the in-process run at step {bad[0]} by {diff[bad[0]]:.3e} m"
+
+
+def _alone(scn, controller: str) -> np.ndarray:
+    """The in-process reference with each robot's core as its own agent process sizes it: one slot per neighbour
+    of its own (``run_single`` pads every robot to the largest degree, which an agent process does not; on a
+    graph whose robots have as many neighbours each, the two are the same)."""
+    from agents.core.agent_step import AgentCore
+    from agents.core.belief import Observations
+    from agents.core.seeding import agent_generator, world_generators
+    from agents.core.world import World
+
+    rng_init, rng_world = world_generators(scn.seed, 0, controller)
+    world = World(scn.world_config(), 1, rng_init)
+    n = scn.world.robots
+    widths = world.slot_valid.sum(axis=1)
+    cores = [AgentCore(scn.agent_config(controller), np.ones((1, int(w)), bool)) for w in widths]
+    rngs = [agent_generator(scn.seed, 0, controller, i) for i in range(n)]
+    poses = np.empty((scn.steps + 1, n, 3))
+    poses[0] = world.pose[0]
+    for k in range(scn.steps):
+        obs = world.sense(rng_world)
+        odom = world.odometry()
+        u, w = np.zeros(n), np.zeros(n)
+        for i, core in enumerate(cores):
+            mine = obs.agent == i
+            out = core.step(world.t, odom[i : i + 1], Observations(np.zeros(int(mine.sum()), np.intp), obs.slot[mine], obs.z[mine]), rngs[i])
+            u[i], w[i] = out.u[0], out.omega[0]
+        world.step(u, w)
+        poses[k + 1] = world.pose[0]
+    return poses
+
+
+RANGE_POSES = [(0.0, 0.0, 0.3), (1.0, 0.1, -2.0), (2.0, -0.1, 1.0), (0.9, 1.0, 2.5), (2.1, 1.1, -0.5), (0.1, 1.2, 0.0)]
+
+
+@pytest.mark.parametrize("per_process", [1, 3, 6])
+def test_hosts_of_robots_with_different_neighbour_sets_reproduce_their_own_processes(tmp_path: Path, per_process: int) -> None:
+    """A range-limited graph (2 or 3 neighbours each): in a host the rows are padded to the widest robot, and each
+    robot still draws and sums exactly what its own process does."""
+    world = WorldSection(robots=6, arena=3.0, graph="range", graph_range=1.25, initial_poses=RANGE_POSES)
+    scn = _scn(20.0, world=world)
+    assert sorted(set(scn.world_config().adjacency.sum(axis=1))) == [2, 3]  # type: ignore[union-attr]
+    res = launch(LaunchSettings(scenario=scn, controller="bayesian", out=tmp_path, agents_per_process=per_process), threading.Event())
+    assert res.stats["missing_twists"] == 0 and res.stats["twists"] == 6 * scn.steps
+    ref = _alone(scn, "bayesian")
+    diff = np.abs(res.poses - ref).max(axis=(1, 2))
+    bad = np.flatnonzero(diff > 1e-12)
+    assert bad.size == 0, f"bus run ({per_process} per process) departs from its robots' own cores at step {bad[0]} by {diff[bad[0]]:.3e} m"
 
 
 def test_realtime_swarm_converges(tmp_path: Path) -> None:

@@ -96,3 +96,26 @@ def test_secure_every_process_is_an_identity_of_its_own(tmp_path: Path) -> None:
 def test_compose_refuses_what_it_cannot_write(tmp_path: Path) -> None:
     p = subprocess.run([*SWARM, "compose", "--robots", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "robots" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def test_agents_per_process_one_container_per_group_of_robots_checked_robot_by_robot(tmp_path: Path) -> None:
+    doc = generate(tmp_path, "--robots", "5", "--agents-per-process", "2", "--hosts", "2")
+    s = doc["services"]
+    agents = {k: v for k, v in s.items() if k.startswith("agent-")}
+    assert list(agents) == ["agent-r0-r1", "agent-r2-r3", "agent-r4"]
+    hosted = {"agent-r0-r1": ["r0", "r1"], "agent-r2-r3": ["r2", "r3"], "agent-r4": ["r4"]}
+    for i, (name, robots) in enumerate(hosted.items()):
+        cmd = agents[name]["command"]
+        if len(robots) > 1:
+            assert cmd[1:3] == ["--robots", ",".join(robots)] and "--robot" not in cmd
+        else:
+            assert cmd[1:3] == ["--robot", robots[0]]  # a group of one is an ordinary agent
+        test = agents[name]["healthcheck"]["test"]
+        assert [test[j + 1] for j, a in enumerate(test) if a == "--expect"] == [f"{r}/agent" for r in robots]
+        assert agents[name]["networks"] == [f"host{i % 2}"]  # the containers alternate between hosts
+        assert cmd[cmd.index("--connect") + 1] == f"tcp/router-{i % 2}:7447"
+        assert agents[name]["restart"] == "on-failure"
+    assert "2 robots' agents per container" in (tmp_path / "compose.yaml").read_text().splitlines()[0]
+    for flags, needle in ((["--agents-per-process", "2", "--secure"], "--secure"), (["--agents-per-process", "3", "--hosts", "3"], "agent containers (2)")):
+        p = subprocess.run([*SWARM, "compose", "--robots", "5", "--out", str(tmp_path / "x"), *flags], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and needle in p.stderr and p.stderr.count("\n") == 1, p.stderr

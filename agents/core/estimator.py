@@ -8,6 +8,7 @@ arrays with the batch axis A (agents) and K neighbour slots, mutated in place by
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -33,11 +34,17 @@ class Estimator(ABC):
     def predict(self, state: Any, dt: float, rng: np.random.Generator) -> None:
         """Propagate the belief over one step of ``dt`` [s] (Algorithm 1, prediction). Default: nothing."""
 
+    def predict_rows(self, state: Any, dt: NDArray, rngs: Sequence[np.random.Generator], widths: NDArray) -> None:
+        """:meth:`predict` row by row: row ``i`` over ``dt[i]`` [s] (NaN or <= 0: not at all) with its own
+        generator ``rngs[i]``, drawing what a batch-of-one state of ``widths[i]`` slots would. Default: nothing."""
+
     @abstractmethod
     def _update(self, state: Any, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None: ...
 
-    def update(self, state: Any, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None:
+    def update(self, state: Any, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator | Sequence[np.random.Generator]) -> None:
         """Fold in observations taken at time ``t`` [s] from odometry poses ``odom`` (A, 3).
+
+        rng: one generator for the batch, or one per agent row (each row's draws from its own, as alone).
 
         The caller (:class:`agents.core.agent_step.AgentCore`) has already refused non-finite readings.
         """
@@ -49,6 +56,12 @@ class Estimator(ABC):
     @abstractmethod
     def moments(self, state: Any, odom: NDArray, t: float) -> Moments:
         """Expectations for the control law at time ``t`` from odometry poses ``odom`` (A, 3)."""
+
+    def moments_rows(self, state: Any, odom: NDArray, t: float, widths: NDArray) -> Moments:
+        """:meth:`moments` with each row computed as on its own (a batch-of-one state of ``widths[i]``
+        slots): the same floating-point operations on the same numbers. Default: :meth:`moments`, for
+        estimators whose moments are elementwise per slot or reduce per slot only."""
+        return self.moments(state, odom, t)
 
     @abstractmethod
     def summary(self, state: Any, odom: NDArray, t: float) -> BeliefSummary:

@@ -24,6 +24,7 @@ the memory traffic of the per-step pass, which dominates the cost of a thousand-
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,7 +32,7 @@ from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations
 from .estimator import Estimator
-from .geometry import odom_to_relative, relative_to_odom, rotate_to_local
+from .geometry import local_rotation, odom_to_relative, relative_to_odom, rotate_to_local
 from .range_bearing import RangeBearingNoise
 from .resampling import SCHEMES, effective_sample_size
 
@@ -53,12 +54,27 @@ class ParticleState:
     resamples: NDArray[np.int64]
     _scratch: dict[int, NDArray[np.float32]] = field(default_factory=dict, repr=False)
 
-    def scratch(self, key: int, shape: tuple[int, ...]) -> NDArray[np.float32]:
-        """A float32 work buffer kept across steps (contents undefined)."""
+    def scratch(self, key: int, shape: tuple[int, ...], zeroed: bool = False) -> NDArray[np.float32]:
+        """A float32 work buffer kept across steps (contents undefined; ``zeroed``: zeros when first made)."""
         buf = self._scratch.get(key)
         if buf is None or buf.shape != shape:
-            buf = self._scratch[key] = np.empty(shape, np.float32)
+            buf = self._scratch[key] = (np.zeros if zeroed else np.empty)(shape, np.float32)
         return buf
+
+
+Draws = np.random.Generator | Sequence[np.random.Generator]  # one generator for the batch, or one per agent row
+
+
+def _by_agent(agents: NDArray) -> Iterator[tuple[int, NDArray[np.intp]]]:
+    """(agent, positions of its events in order) for every agent in ``agents`` (M,), agents ascending."""
+    if agents.size == 0:
+        return
+    first = int(agents[0])
+    if (agents == first).all():
+        yield first, np.arange(agents.size)
+        return
+    for agent in np.unique(agents):
+        yield int(agent), np.flatnonzero(agents == agent)
 
 
 def isotropic_gaussian_2d(
@@ -74,10 +90,16 @@ def isotropic_gaussian_2d(
     if out is None:
         out = np.empty((2, *shape), np.float32)
     rng.random(dtype=np.float32, out=out)
+    return box_muller(out, np.float32(-2.0 * sigma * sigma))
+
+
+def box_muller(out: NDArray[np.float32], scale: np.float32 | NDArray[np.float32]) -> tuple[NDArray, NDArray]:
+    """Uniforms ``out`` (2, ...) in [0, 1) -> two N(0, sigma^2) halves, in place; ``scale = -2 sigma^2`` as float32,
+    a scalar or broadcast against ``out[0]`` (a sigma per row). Elementwise: zeros stay zeros."""
     r, phi = out[0], out[1]
     np.negative(r, out=r)
     np.log1p(r, out=r)  # log(1 - u), 1 - u in (0, 1]: never log(0)
-    r *= np.float32(-2.0 * sigma * sigma)
+    r *= scale
     np.sqrt(r, out=r)
     phi *= np.float32(2.0 * np.pi)
     s = np.sin(phi)
@@ -137,7 +159,34 @@ class ParticleBelief(Estimator):
         state.qx += nx
         state.qy += ny
 
-    def _update(self, state: ParticleState, obs: Observations, odom: NDArray, t: float, rng: np.random.Generator) -> None:
+    def predict_rows(self, state: ParticleState, dt: NDArray, rngs: Sequence[np.random.Generator], widths: NDArray) -> None:
+        """Row ``i``'s noise: its own generator fills the uniforms of its ``widths[i]`` slots exactly as
+        :meth:`predict` on its own (1, widths[i], P) state would (x half, then y half), and one Box-Muller
+        pass over the batch turns them into steps (elementwise: the same numbers as alone; the padding
+        and the rows not stepping hold zeros, which stay zeros)."""
+        with np.errstate(invalid="ignore"):
+            step = dt > 0
+        if self.walk_sigma == 0 or not step.any():
+            return
+        buf = state.scratch(2, (2, *state.qx.shape), zeroed=True)
+        if not step.all():
+            buf[:, ~step] = 0.0
+        for i in np.flatnonzero(step):
+            w = int(widths[i])
+            if w:
+                rngs[i].random(dtype=np.float32, out=buf[0, i, :w])
+                rngs[i].random(dtype=np.float32, out=buf[1, i, :w])
+        sigma = self.walk_sigma * np.sqrt(np.where(step, dt, 0.0))
+        scale = (-2.0 * sigma * sigma).astype(np.float32)[:, None, None]
+        nx, ny = box_muller(buf, scale)
+        if step.all():
+            state.qx += nx
+            state.qy += ny
+        else:
+            state.qx[step] += nx[step]
+            state.qy[step] += ny[step]
+
+    def _update(self, state: ParticleState, obs: Observations, odom: NDArray, t: float, rng: Draws) -> None:
         first = ~state.initialized[obs.agent, obs.slot]
         if not first.any():
             self._reweight(state, obs.agent, obs.slot, obs.z, odom, rng)
@@ -147,7 +196,14 @@ class ParticleBelief(Estimator):
         if seen.any():
             self._reweight(state, obs.agent[seen], obs.slot[seen], obs.z[seen], odom, rng)
 
-    def _initialise(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
+    def _initialise(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: Draws) -> None:
+        if isinstance(rng, np.random.Generator):
+            self._initialise_from(state, a, k, z, odom, rng)
+            return
+        for agent, pos in _by_agent(a):  # each agent's clouds from its own generator, in its own order
+            self._initialise_from(state, a[pos], k[pos], z[pos], odom, rng[agent])
+
+    def _initialise_from(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
         m, p = len(a), self.n_particles
         draws = z[:, None, :] + self.noise.sample(rng, (m, p))
         e = np.abs(draws[..., 0])
@@ -157,7 +213,7 @@ class ParticleBelief(Estimator):
         state.w[a, k] = 1.0 / p
         state.initialized[a, k] = True
 
-    def _reweight(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: np.random.Generator) -> None:
+    def _reweight(self, state: ParticleState, a: NDArray, k: NDArray, z: NDArray, odom: NDArray, rng: Draws) -> None:
         qx, qy = state.qx[a, k], state.qy[a, k]  # (M, P) float32 copies
         px, py = odom_to_relative(qx, qy, odom[a].astype(np.float32))
         e = np.sqrt(px * px + py * py)
@@ -176,7 +232,7 @@ class ParticleBelief(Estimator):
         w /= total
         low = effective_sample_size(w) < self.resample_threshold * self.n_particles
         if low.any():
-            idx = self._resample(w[low], rng)
+            idx = self._resample_rows(w[low], a[low], rng)
             rows = np.arange(idx.shape[0])[:, None]
             qx[low] = qx[low][rows, idx]
             qy[low] = qy[low][rows, idx]
@@ -185,6 +241,16 @@ class ParticleBelief(Estimator):
             state.qx[a, k] = qx
             state.qy[a, k] = qy
         state.w[a, k] = w
+
+    def _resample_rows(self, w: NDArray, agents: NDArray, rng: Draws) -> NDArray[np.intp]:
+        """Resampling indices for the rows of ``w`` (M, P); with one generator per agent, each agent's rows are
+        resampled on their own (the row-wise search offsets rows by their index: alone, as in its own core)."""
+        if isinstance(rng, np.random.Generator):
+            return self._resample(w, rng)
+        idx = np.empty(w.shape, np.intp)
+        for agent, pos in _by_agent(agents):
+            idx[pos] = self._resample(w[pos], rng[agent])
+        return idx
 
     def _local_unit(self, state: ParticleState, odom: NDArray) -> NDArray:
         """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K):
@@ -220,11 +286,27 @@ class ParticleBelief(Estimator):
         )
 
     def summary(self, state: ParticleState, odom: NDArray, t: float) -> BeliefSummary:
-        px, py = odom_to_relative(state.qx.astype(np.float64), state.qy.astype(np.float64), odom)
-        w = state.w.astype(np.float64)
-        mean = np.stack([np.einsum("akp,akp->ak", w, px), np.einsum("akp,akp->ak", w, py)], axis=-1)
-        d = np.stack([px, py], axis=-1) - mean[:, :, None, :]
-        cov = np.einsum("akp,akpi,akpj->akij", w, d, d)
+        """Weighted mean and covariance (float64) taken in the odometry frame, then moved into the robot frame:
+        the change of frame is rigid, so it commutes with both and no particle is rotated (8x cheaper than
+        rotating every particle and a three-operand einsum; the same numbers to about 1e-13)."""
+        f64 = np.float64
+        w, qx, qy = state.w, state.qx, state.qy
+        sw = np.einsum("akp->ak", w, dtype=f64)
+        mx = np.einsum("akp,akp->ak", w, qx, dtype=f64)
+        my = np.einsum("akp,akp->ak", w, qy, dtype=f64)
+        dx = qx - mx[..., None]
+        dy = qy - my[..., None]
+        wdx = w * dx
+        cxx = np.einsum("akp,akp->ak", wdx, dx)
+        cxy = np.einsum("akp,akp->ak", wdx, dy)
+        np.multiply(w, dy, out=dx)  # w dy, in dx's memory
+        cyy = np.einsum("akp,akp->ak", dx, dy)
+        c, s = np.cos(odom[:, 2, None]), np.sin(odom[:, 2, None])
+        # sum_p w (q - o) (the weights sum to 1 only to float32 precision: as the particles' own mean would be)
+        rx, ry = rotate_to_local(mx - odom[:, 0, None] * sw, my - odom[:, 1, None] * sw, c, s)
+        cov_q = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+        rot = local_rotation(odom[:, 2])[:, None]  # R(-theta), (A, 1, 2, 2)
+        cov = rot @ cov_q @ np.swapaxes(rot, -1, -2)
         return BeliefSummary(
-            mean=mean, cov=cov, ess=effective_sample_size(w), valid=self.fresh(state, t) & state.initialized
+            mean=np.stack([rx, ry], axis=-1), cov=cov, ess=effective_sample_size(w), valid=self.fresh(state, t) & state.initialized
         )

@@ -7,12 +7,13 @@ mapping lives here only):
 - ``(block, 0)``: initial poses and observation phases (shared by all controllers);
 - ``(block, 1 + c, 0)``: the world's sensing noise and drops;
 - ``(block, 1 + c, 1)``: the agents' filters, when all agents of a block are one batch (Monte Carlo);
-- ``(block, 1 + c, 1, i)``: robot i's own agent, when each agent is its own process (or batch of one);
+- ``(block, 1 + c, 1, i)``: robot i's own agent, when each agent is its own process (or batch of one), or
+  row i of an agent host's batch (one generator per row: :class:`agents.core.agent_step.AgentCore`);
 - ``(SENSING_KEY,)``: virtual range-and-bearing sensing of real and mixed swarms (``swarm sense``: phases,
   noise and drops), a real-time service outside any Monte Carlo block.
 
-A lockstep run over the bus (simulator + one process per agent) and the in-process run with
-per-agent streams therefore draw exactly the same numbers.
+A lockstep run over the bus (simulator + one process per agent, or agent hosts of several robots)
+and the in-process run with per-agent streams therefore draw exactly the same numbers.
 """
 
 from __future__ import annotations

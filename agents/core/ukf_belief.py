@@ -91,6 +91,15 @@ class UnscentedBelief(Estimator):
             state.cov[..., 0, 0] += q
             state.cov[..., 1, 1] += q
 
+    def predict_rows(self, state: UKFState, dt: NDArray, rngs, widths: NDArray) -> None:
+        with np.errstate(invalid="ignore"):
+            step = dt > 0
+        if not step.any():
+            return
+        q = self.walk_sigma**2 * dt[step]  # the same float operations as predict's, row by row
+        state.cov[step, :, 0, 0] += q[:, None]
+        state.cov[step, :, 1, 1] += q[:, None]
+
     def sigma_points(self, mean: NDArray, cov: NDArray) -> NDArray:
         """(..., 2), (..., 2, 2) -> (..., 5, 2): the mean, then mean +/- spread * columns of chol(cov)."""
         chol = np.linalg.cholesky(0.5 * (cov + np.swapaxes(cov, -1, -2)) + 1e-12 * np.eye(2))
@@ -166,6 +175,26 @@ class UnscentedBelief(Estimator):
             sin_a=(sy * inv) @ self.wm,
             valid=self.fresh(state, t) & state.initialized,
         )
+
+    def moments_rows(self, state: UKFState, odom: NDArray, t: float, widths: NDArray) -> Moments:
+        """``(A, K, 5) @ wm`` is one BLAS call per agent over its K slots (a dot product for one slot, a
+        matrix-vector product for several): a padded row is summed differently from the same row alone.
+        So the sigma-point means are taken per group of rows of one width, on their own slots."""
+        k = state.mean.shape[1]
+        if (widths == k).all():
+            return self.moments(state, odom, t)
+        px, py = odom_to_relative(state.mean[..., 0], state.mean[..., 1], odom)
+        x = self.sigma_points(state.mean, state.cov)
+        sx, sy = odom_to_relative(x[..., 0], x[..., 1], odom)
+        inv = 1.0 / np.maximum(np.hypot(sx, sy), 1e-12)
+        cos_a, sin_a = np.zeros(px.shape), np.zeros(px.shape)
+        for w in np.unique(widths):
+            if w == 0:
+                continue
+            sel = np.flatnonzero(widths == w)
+            cos_a[sel, :w] = (sx[sel, :w] * inv[sel, :w]) @ self.wm
+            sin_a[sel, :w] = (sy[sel, :w] * inv[sel, :w]) @ self.wm
+        return Moments(px=px, py=py, cos_a=cos_a, sin_a=sin_a, valid=self.fresh(state, t) & state.initialized)
 
     def summary(self, state: UKFState, odom: NDArray, t: float) -> BeliefSummary:
         px, py = odom_to_relative(state.mean[..., 0], state.mean[..., 1], odom)

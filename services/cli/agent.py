@@ -1,4 +1,5 @@
-"""``swarm agent``: one robot's agent (Bayes filter + control law) on its own Zenoh keys."""
+"""``swarm agent``: one robot's agent (Bayes filter + control law) on its own Zenoh keys; with several
+robots (``--robot r0 --robot r1`` or ``--robots r0,r1``), an agent host running their agents in one process."""
 
 from __future__ import annotations
 
@@ -7,22 +8,36 @@ import argparse
 from agents.core.agent_step import CONTROLLERS
 from agents.core.kinematics import DEFAULT_DT
 
-from .common import add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float, robot_name
+from .common import CLIError, add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float, robot_name
 
 NAME = "agent"
-HELP = "run one robot's agent: Bayes filter + control law on its own Zenoh keys"
+HELP = "run one robot's agent (or several robots' agents in one process): Bayes filter + control law on each robot's own Zenoh keys"
 DESCRIPTION = (
     "Subscribe to swarm/<swarm>/<robot>/obs, odom and the clock; publish cmd_vel and belief; "
     "declare swarm/<swarm>/<robot>/alive/agent. Refuses to start (exit 2) while that token is already alive. "
+    "With several robots (--robot repeated, or --robots R0,R1,...) one process hosts their agents: each robot keeps "
+    "its keys, token, random stream and counters, and their filter steps run as one batched call; it refuses to start "
+    "while any of them has an agent. "
     "SIGINT/SIGTERM publish a zero twist and exit 0; a lockstep agent whose simulator is gone for --orphan-timeout "
     "exits 1, and so does an agent whose launcher died."
 )
 
 
+def robot_names(text: str) -> list[str]:
+    """An argparse type: a comma-separated list of robot names (each as ``robot_name``)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected robot names separated by commas, got {text!r}")
+    return [robot_name(n) for n in names]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
 
-    p.add_argument("--robot", type=robot_name, required=True, help="this robot's bus name (letters, digits, _ and -), e.g. r0")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robot", type=robot_name, action="append", help="this robot's bus name (letters, digits, _ and -), e.g. r0; "
+                     "repeat it to host several robots' agents in this process")  # fmt: skip
+    who.add_argument("--robots", type=robot_names, metavar="R0,R1,...", help="host these robots' agents in this process")
     add_swarm_argument(p)
     p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
     p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
@@ -46,25 +61,37 @@ def run(args: argparse.Namespace) -> int:
     from services.config.scenario import Scenario, load_scenario
     from services.config.zenoh_config import options_from_args
 
+    robots = args.robots or args.robot
+    twice = sorted({r for r in robots if robots.count(r) > 1})
+    if twice:
+        raise CLIError(f"robot {twice[0]} is given twice: one process hosts a robot's agent once")
     setup_logging(args.log_level)
     scn = load_scenario(args.scenario) if args.scenario else Scenario()
     if args.sigma_range is not None or args.sigma_bearing is not None:
         scn = scn.with_diagonal_noise(args.sigma_range, args.sigma_bearing)
-    settings = AgentSettings.from_scenario(
-        scn,
-        args.robot,
-        controller=args.controller or (scn.controllers[0] if args.scenario else "bayesian"),
-        seed=args.seed,
-        graph=bool(args.scenario),  # without a scenario, neighbours are added as they are first seen
-        swarm=args.swarm,
-        clock=args.clock,
-        period=args.period,
-        belief_every=args.belief_every,
-        status_every=args.status_every,
-        orphan_timeout=args.orphan_timeout,
-    )
+    settings = [
+        AgentSettings.from_scenario(
+            scn,
+            robot,
+            controller=args.controller or (scn.controllers[0] if args.scenario else "bayesian"),
+            seed=args.seed,
+            graph=bool(args.scenario),  # without a scenario, neighbours are added as they are first seen
+            swarm=args.swarm,
+            clock=args.clock,
+            period=args.period,
+            belief_every=args.belief_every,
+            status_every=args.status_every,
+            orphan_timeout=args.orphan_timeout,
+        )
+        for robot in robots
+    ]
     stop = stop_on_signals()
     orphaned = die_with_parent(stop, parent_fd_from_env())  # started by a launcher: end with it
     with session(options_from_args(args)) as sess:
-        rc = AgentNode(sess, settings).run(stop)
+        if len(settings) == 1:
+            rc = AgentNode(sess, settings[0]).run(stop)
+        else:
+            from agents.host import AgentHost
+
+            rc = AgentHost(sess, settings).run(stop)
     return EXIT_INCOMPLETE if orphaned() else rc

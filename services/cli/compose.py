@@ -8,7 +8,7 @@ from pathlib import Path
 from .common import add_swarm_argument, one_controller, positive_float, positive_int
 
 NAME = "compose"
-HELP = "write a docker compose file for N robots: router, simulator, one agent container per robot, optional recorder"
+HELP = "write a docker compose file for N robots: router, simulator, one agent container per robot (or per K robots), optional recorder"
 DESCRIPTION = (
     "Write OUT/compose.yaml and OUT/compose-config/ (scenario.toml, router.json5): a router (swarm router or zenohd), "
     "the simulator, agents r0..rN-1 each in its own container, and with --record the recorder writing "
@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--secure", action="store_true", help="TLS, authentication and access control (not available yet)")
     p.add_argument("--hosts", type=positive_int, default=1,
                    help="spread the swarm over H hosts (H Docker networks): a router per host, linked to the first; agents alternate")  # fmt: skip
+    p.add_argument("--agents-per-process", type=positive_int, default=1, metavar="K",
+                   help="one agent container per K robots (agent-r0-r2: swarm agent --robots r0,r1,r2); default 1: one per robot")  # fmt: skip
     p.add_argument("--router", choices=ROUTERS, default="swarm", help="the router: swarm router (default) or zenohd")
     p.add_argument("--image", default=IMAGE, help=f"the project's image (default {IMAGE})")
     p.add_argument("--zenohd-image", default=ZENOHD_IMAGE, help=f"with --router zenohd (default {ZENOHD_IMAGE})")
@@ -59,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         settings = ComposeSettings(
             scenario=scn, controller=args.controller, realtime=args.realtime, record=args.record, secure=args.secure,
             router=args.router, swarm=args.swarm, image=args.image, zenohd_image=args.zenohd_image, hosts=args.hosts,
+            agents_per_process=args.agents_per_process,
         )  # fmt: skip
     except ValueError as exc:
         raise CLIError(str(exc)) from None

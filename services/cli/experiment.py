@@ -9,6 +9,7 @@ from pathlib import Path
 from services.config.scenario import PROFILES, encode_scenario
 
 from .common import CLIError, controllers, noise_text, nonneg_float, positive_float, positive_int, resolve_scenario
+from .sweep import open_executor, scheduler_address
 
 NAME = "experiment"
 HELP = "reproduce the paper's simulations (Fig. 6b, 6c, ...) with a vectorised Monte Carlo engine"
@@ -33,7 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/<scenario name>)")
     p.add_argument("--trajectories", action="store_true", help="also plot run 0's paths (like Fig. 3)")
-    p.add_argument("--jobs", type=positive_int, help="worker processes (default: one per core)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--jobs", type=positive_int, help="worker processes on this machine (default: one per core)")
+    where.add_argument("--scheduler", type=scheduler_address, metavar="tcp://HOST:PORT",
+                       help="run the blocks on an existing Dask scheduler's workers instead (same numbers)")  # fmt: skip
     p.add_argument("--block-runs", type=positive_int, default=DEFAULT_BLOCK_RUNS,
                    help=f"runs per vectorised batch (part of the seed's meaning; default {DEFAULT_BLOCK_RUNS})")  # fmt: skip
     p.add_argument("--dump-scenario", action="store_true", help="print the resolved scenario as TOML and exit")
@@ -55,7 +59,12 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.config.paths import OutputLock, writable_dir
-    from services.offline.experiment import format_summary, run_experiment, write_outputs
+    from services.offline.experiment import check_experiment, format_summary, run_experiment, write_outputs
+
+    try:
+        check_experiment(scn, list(scn.controllers), args.block_runs)  # before any worker starts or scheduler is dialled
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
 
     out = writable_dir(Path(args.out or f"out/{scn.name}"))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM ends it as Ctrl-C does: status 130
@@ -65,17 +74,21 @@ def run(args: argparse.Namespace) -> int:
             f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",
             flush=True,
         )
-        bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
-        try:
-            res = run_experiment(scn, jobs=args.jobs, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n))
-        except ValueError as exc:
-            raise CLIError(str(exc)) from None
-        finally:
-            bar.close()
+        with open_executor(args.scheduler, args.jobs, dask=bool(args.scheduler)) as executor:
+            if args.scheduler:
+                print(f"on {executor.describe()}", flush=True)
+            bar = tqdm(total=scn.runs * len(scn.controllers), unit="run", desc=scn.name, disable=args.quiet, file=sys.stderr)
+            try:
+                res = run_experiment(scn, block_runs=args.block_runs, progress=lambda done, total: bar.update(done - bar.n), executor=executor)
+            except ValueError as exc:
+                raise CLIError(str(exc)) from None
+            finally:
+                bar.close()
         written = write_outputs(res, out, trajectories=args.trajectories)
     print(format_summary(res.summary()))
     updates = res.particle_updates()
     rate = f", {updates / res.wall_seconds / 1e6:.1f} M particle updates/s" if updates else ""
-    print(f"wall time {res.wall_seconds:.1f} s on {res.jobs} worker(s){rate}")
+    where = f"Dask worker(s) of {args.scheduler}" if args.scheduler else "worker(s)"
+    print(f"wall time {res.wall_seconds:.1f} s on {res.jobs} {where}{rate}")
     print(f"wrote {', '.join(str(w) for w in written)}")
     return 0

@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="where the embedded router listens, so outside tools can watch")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="join an existing router instead of starting one")
     p.add_argument("--start-timeout", type=positive_float, default=60.0, help="longest wait for every robot's first pose [s] (default 60)")
+    p.add_argument("--view", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT",
+                   help="serve the live viewer (swarm view) beside the lab and print its URL (default 127.0.0.1:8080)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--process-log-level", default="info", choices=("debug", "info", "warning", "error"), help="of the lab's processes' log files (default info)")
     add_log_level(p, "warning")
@@ -59,11 +61,19 @@ def run(args: argparse.Namespace) -> int:
         log_level=args.process_log_level,
         force=args.force,
         start_timeout=args.start_timeout,
+        view=args.view,
     )
     try:
         check_settings(settings)
     except ValueError as exc:  # LabError and PathError included
         raise CLIError(str(exc)) from None
+    if args.view is not None:  # --view: an address that cannot be served is refused before anything starts
+        from services.view.server import ViewError, check_http
+
+        try:
+            check_http(args.view, "--view")
+        except ViewError as exc:
+            raise CLIError(str(exc)) from None
     real, sim = len(lab.real()), len(lab.simulated())
     print(
         f"swarm lab {lab.name}: {real} real + {sim} simulated robots ({lab.controller}), "

@@ -9,7 +9,7 @@ from pathlib import Path
 from .common import CLIError, add_log_level, add_swarm_argument, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
 
 NAME = "sim"
-HELP = "the main job: embedded router + simulator + one agent process per robot, with progress and a summary"
+HELP = "the main job: embedded router + simulator + one agent process per robot (or per K robots), with progress and a summary"
 DESCRIPTION = (
     "Start an embedded Zenoh router (or join one with --connect), the simulator and N agent processes; "
     "show sim time and RMSE while running; end with a summary, rmse.csv, rmse.png and trajectories.png in --out. "
@@ -31,7 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="write into an output folder another run holds")
     add_swarm_argument(p, default=None, help="swarm name in the keys (default: a fresh name with the embedded router, demo with --connect)")
     p.add_argument("--wait-agents", type=nonneg_float, help="wait this long for agents to be up, or to come back [s] (default 60)")
+    p.add_argument("--agents-per-process", type=positive_int, default=1, metavar="K",
+                   help="host K robots' agents in each agent process (their filter steps batched); default 1: one process per robot, as on robots")  # fmt: skip
     p.add_argument("--record", metavar="OUT.mcap", help="record every key of the run into an MCAP file")
+    p.add_argument("--view", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT",
+                   help="serve the live viewer (swarm view) beside the run and print its URL (default 127.0.0.1:8080)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_log_level(p, "warning")
 
@@ -66,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         record=Path(args.record) if args.record else None,
         swarm=args.swarm or ("demo" if args.connect else fresh_swarm_name()),
         force=args.force,
+        agents_per_process=args.agents_per_process,
+        view=args.view,
     )
     if args.wait_agents is not None:
         settings.wait_agents = args.wait_agents
@@ -73,8 +79,18 @@ def run(args: argparse.Namespace) -> int:
         check_settings(settings)
     except ValueError as exc:  # PathError included
         raise CLIError(str(exc)) from None
+    if args.view is not None:  # --view: an address that cannot be served is refused before anything starts
+        from services.view.server import ViewError, check_http
+
+        try:
+            check_http(args.view, "--view")
+        except ViewError as exc:
+            raise CLIError(str(exc)) from None
+    k = settings.agents_per_process
+    procs = -(-scn.world.robots // k)
+    who = f"{scn.world.robots} agent processes" if k == 1 else f"{scn.world.robots} robots in {procs} agent process{'es' if procs > 1 else ''} (up to {k} each)"
     print(
-        f"swarm sim: {scn.world.robots} agent processes ({settings.controller}), {settings.clock}, {scn.duration:g} s, "
+        f"swarm sim: {who} ({settings.controller}), {settings.clock}, {scn.duration:g} s, "
         f"noise {noise_text(scn)}, seed {scn.seed}, swarm {settings.swarm}"
         + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
         flush=True,

@@ -2,20 +2,18 @@
 
 Runs are processed in blocks of ``block_runs`` worlds; one block is one batch through the same
 :class:`agents.core.agent_step.AgentCore` a robot process uses (batch = runs x robots). Blocks
-are independent tasks, spread over worker processes.
+are independent tasks, run by an :class:`~services.offline.executor.Executor`: worker processes on
+this machine (``swarm experiment``) or Dask distributed (``swarm experiment --scheduler``, ``swarm sweep``).
 
 Determinism: every block draws from the generators of :mod:`agents.core.seeding`: the initial
 poses and observation phases are shared by every controller (so the controllers are compared on
 the same worlds), the sensing noise and the filters have streams of their own. The numbers depend on the seed, the
-scenario and ``block_runs`` only, not on the number of worker processes or on which other
-controllers run beside.
+scenario and ``block_runs`` only, not on the executor, the number of worker processes, the order in which blocks
+finish or on which other controllers run beside.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +27,7 @@ from agents.core.belief import Observations
 from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
 from agents.core.world import CONVERGED_RMSE, World, pairwise_rmse, time_below
 from services.config.scenario import Scenario
+from services.offline.executor import Executor, ProcessPoolExecutor
 
 DEFAULT_BLOCK_RUNS = 25
 SUMMARY_TIMES = (10.0, 20.0, 30.0, 60.0)
@@ -80,8 +79,40 @@ def run_block(scn: Scenario, block: int, n_runs: int, controller: str, keep_traj
     return BlockResult(block, controller, rmse, traj, time.perf_counter() - t0)
 
 
-def _run_block_task(args: tuple[Scenario, int, int, str, bool]) -> BlockResult:
-    return run_block(*args)
+BlockTask = tuple[Scenario, int, int, str, bool]  # run_block's arguments: (scenario, block, runs, controller, keep trajectory)
+
+
+def run_block_task(task: BlockTask) -> BlockResult:
+    """:func:`run_block` of one task tuple: what an executor's workers run (a module-level function, picklable by name)."""
+    return run_block(*task)
+
+
+def controller_order(controllers: list[str]) -> list[str]:
+    """The particle filter dominates the cost: its blocks go first, so the workers finish together."""
+    return sorted(controllers, key=lambda c: c not in ("bayesian",))
+
+
+def block_tasks(scn: Scenario, controllers: list[str], block_runs: int = DEFAULT_BLOCK_RUNS, keep_trajectory: bool = True) -> list[BlockTask]:
+    """The run blocks of one experiment, the costly controllers' first; block b holds runs
+    b * block_runs .. and has seeds of its own, so a block's numbers depend on (scenario, block, controller) only."""
+    blocks = [(b, min(block_runs, scn.runs - b * block_runs)) for b in range((scn.runs + block_runs - 1) // block_runs)]
+    return [(scn, b, n, c, keep_trajectory and b == 0) for c in controller_order(controllers) for (b, n) in blocks]
+
+
+def check_experiment(scn: Scenario, controllers: list[str], block_runs: int) -> None:
+    """ValueError for what would fail only once the workers run (or not fit in memory)."""
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
+    if block_runs < 1:
+        raise ValueError(f"block_runs must be >= 1, got {block_runs}")
+    scn.world_config()  # fail before starting workers
+    curves = scn.runs * len(controllers) * (scn.steps + 1) * 8
+    if curves > MAX_CURVE_BYTES:
+        raise ValueError(
+            f"{scn.runs} runs x {len(controllers)} controllers x {scn.steps + 1} steps need {curves / 1e9:.1f} GB for the RMSE curves "
+            f"(at most {MAX_CURVE_BYTES / 1e9:.0f} GB): fewer runs or a shorter duration"
+        )
 
 
 @dataclass
@@ -127,6 +158,20 @@ class ExperimentResult:
         return rows
 
 
+def assemble(
+    scn: Scenario, controllers: list[str], results: list[BlockResult], wall: float = 0.0,
+    block_runs: int = DEFAULT_BLOCK_RUNS, workers: int = 1,
+) -> ExperimentResult:  # fmt: skip
+    """One experiment's result from its blocks, in any order: each controller's runs in block order."""
+    results = sorted(results, key=lambda r: (r.controller, r.block))
+    rmse = {c: np.concatenate([r.rmse for r in results if r.controller == c]) for c in controllers}
+    traj = {r.controller: r.trajectory for r in results if r.trajectory is not None}
+    traj = {c: traj[c] for c in controllers if c in traj}
+    cpu = {c: sum(r.seconds for r in results if r.controller == c) for c in controllers}
+    times = np.arange(scn.steps + 1) * scn.world.dt
+    return ExperimentResult(scn, controllers, times, rmse, traj, wall, cpu, block_runs, workers)  # type: ignore[arg-type]
+
+
 def run_experiment(
     scn: Scenario,
     controllers: list[str] | None = None,
@@ -134,53 +179,33 @@ def run_experiment(
     block_runs: int = DEFAULT_BLOCK_RUNS,
     progress: Callable[[int, int], None] | None = None,
     keep_trajectory: bool = True,
+    executor: Executor | None = None,
 ) -> ExperimentResult:
-    """Run ``scn.runs`` runs of each controller; ``progress(done_runs, total_runs)`` after each block."""
+    """Run ``scn.runs`` runs of each controller; ``progress(done_runs, total_runs)`` after each block.
+
+    The blocks run on ``executor`` (left open: the caller owns it), or on a
+    :class:`~services.offline.executor.ProcessPoolExecutor` of ``jobs`` processes (default one per core)
+    opened and closed here. Same numbers on either, in whatever order the blocks finish."""
     controllers = list(controllers or scn.controllers)
-    for c in controllers:
-        if c not in CONTROLLERS:
-            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
-    if block_runs < 1:
-        raise ValueError(f"block_runs must be >= 1, got {block_runs}")
-    scn.world_config()  # fail before starting workers
-    curves = scn.runs * len(controllers) * (scn.steps + 1) * 8
-    if curves > MAX_CURVE_BYTES:
-        raise ValueError(
-            f"{scn.runs} runs x {len(controllers)} controllers x {scn.steps + 1} steps need {curves / 1e9:.1f} GB for the RMSE curves "
-            f"(at most {MAX_CURVE_BYTES / 1e9:.0f} GB): fewer runs or a shorter duration"
-        )
-    jobs = max(1, jobs if jobs is not None else (os.cpu_count() or 1))
-    blocks = [(b, min(block_runs, scn.runs - b * block_runs)) for b in range((scn.runs + block_runs - 1) // block_runs)]
-    # the particle filter dominates the cost: schedule its blocks first so the workers finish together
-    order = sorted(controllers, key=lambda c: c not in ("bayesian",))
-    tasks = [(scn, b, n, c, keep_trajectory and b == 0) for c in order for (b, n) in blocks]
+    check_experiment(scn, controllers, block_runs)
+    tasks = block_tasks(scn, controllers, block_runs, keep_trajectory)
     total = scn.runs * len(controllers)
+    own = executor is None
+    ex: Executor = ProcessPoolExecutor(jobs) if executor is None else executor
     done = 0
     results: list[BlockResult] = []
     t0 = time.perf_counter()
-    if jobs == 1 or len(tasks) == 1:
-        for task in tasks:
-            results.append(_run_block_task(task))
-            done += task[2]
+    try:
+        for i, res in ex.map_unordered(run_block_task, tasks):
+            results.append(res)
+            done += tasks[i][2]
             if progress:
                 progress(done, total)
-    else:
-        ctx = mp.get_context("spawn")  # fresh interpreters: no inherited state, same numbers as in-process
-        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx) as pool:
-            futures = {pool.submit(_run_block_task, t): t for t in tasks}
-            for fut in cf.as_completed(futures):
-                results.append(fut.result())
-                done += futures[fut][2]
-                if progress:
-                    progress(done, total)
+    finally:
+        if own:
+            ex.close()
     wall = time.perf_counter() - t0
-    results.sort(key=lambda r: (r.controller, r.block))
-    rmse = {c: np.concatenate([r.rmse for r in results if r.controller == c]) for c in controllers}
-    traj = {r.controller: r.trajectory for r in results if r.trajectory is not None}
-    traj = {c: traj[c] for c in controllers if c in traj}
-    cpu = {c: sum(r.seconds for r in results if r.controller == c) for c in controllers}
-    times = np.arange(scn.steps + 1) * scn.world.dt
-    return ExperimentResult(scn, controllers, times, rmse, traj, wall, cpu, block_runs, jobs)  # type: ignore[arg-type]
+    return assemble(scn, controllers, results, wall, block_runs, ex.workers)
 
 
 def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None = None) -> NDArray:

@@ -1,8 +1,9 @@
 """``swarm compose``: a docker compose file for a simulated swarm of N robots, with its configs.
 
 One service per process, as deployed: a router (``swarm router`` or ``zenohd``), the simulator, one
-agent per robot (``r0`` .. ``rN-1``, unique ids, each its own container), and optionally the recorder
-writing MCAP into a bind-mounted folder. Every client connects to the router by its service name.
+agent per robot (``r0`` .. ``rN-1``, unique ids, each its own container) or, with ``agents_per_process``
+K > 1, one agent host per K robots (``agent-r0-r2`` runs ``swarm agent --robots r0,r1,r2``; its health
+check expects every hosted robot's token), and optionally the recorder writing MCAP into a bind-mounted folder. Every client connects to the router by its service name.
 Health checks are ``swarm status --expect ROBOT/ROLE`` (the router's: that it answers); restart
 policies follow the supervision semantics: the router and the agents come back after a crash (a
 restarted agent rejoins; the simulator rides out a router outage), the simulator is the bounded job
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import yaml
 
+from agents.settings import host_groups as agent_groups
 from services.config.scenario import Scenario, encode_scenario
 
 ROUTER_PORT = 7447
@@ -47,10 +49,18 @@ class ComposeSettings:
     # hosts > 1: a router per host on its own network, linked to host 0's router over a network of the
     # routers ("link"); agents alternate between hosts, the simulator and recorder are on host 0
     hosts: int = 1
+    # K > 1: one agent container per K robots (an agent host: their agents in one process)
+    agents_per_process: int = 1
 
     def __post_init__(self) -> None:
-        if self.hosts < 1 or self.hosts > len(self.scenario.robot_names()):
-            raise ValueError(f"hosts must be between 1 and the number of robots, not {self.hosts}")
+        if self.agents_per_process < 1:
+            raise ValueError(f"agents per process must be >= 1, not {self.agents_per_process}")
+        groups = len(agent_groups(self.scenario.robot_names(), self.agents_per_process))
+        if self.hosts < 1 or self.hosts > groups:
+            what = "the number of robots" if self.agents_per_process == 1 else f"the number of agent containers ({groups})"
+            raise ValueError(f"hosts must be between 1 and {what}, not {self.hosts}")
+        if self.secure and self.agents_per_process > 1:
+            raise ValueError("--secure gives each robot's identity its own keys only: an agent host's identity is not generated yet (use --agents-per-process 1)")
         if self.router not in ROUTERS:
             raise ValueError(f"router must be one of {', '.join(ROUTERS)}, not {self.router!r}")
         if self.secure and self.hosts > 1:
@@ -78,7 +88,7 @@ def router_names(s: "ComposeSettings") -> list[str]:
 
 
 def host_of(s: "ComposeSettings", robot_index: int) -> int:
-    """The host an agent runs on: robots alternate between hosts."""
+    """The host an agent runs on: robots (agent containers, with ``agents_per_process`` > 1) alternate between hosts."""
     return robot_index % s.hosts
 
 
@@ -169,16 +179,17 @@ def compose_document(s: ComposeSettings) -> dict:
             "stop_grace_period": "20s",  # it closes the file (summary and index) on SIGTERM
         }, 0, router_ready)  # fmt: skip
         services["simulator"]["depends_on"]["recorder"] = {"condition": "service_healthy"}
-    for i, r in enumerate(names):
+    for i, (label, robots) in enumerate(agent_groups(names, s.agents_per_process).items()):
         h = host_of(s, i)
-        services[f"agent-{r}"] = placed({
+        who = ["--robot", robots[0]] if len(robots) == 1 else ["--robots", ",".join(robots)]
+        services[f"agent-{label}"] = placed({
             "image": s.image,
-            "command": ["agent", "--robot", r, "--scenario", "/config/scenario.toml", "--controller", s.controller,
-                        "--clock", "realtime" if s.realtime else "lockstep", *client(h, r)],
+            "command": ["agent", *who, "--scenario", "/config/scenario.toml", "--controller", s.controller,
+                        "--clock", "realtime" if s.realtime else "lockstep", *client(h, robots[0])],
             "volumes": [config],
             "environment": env,
             "restart": "on-failure",  # a crashed agent comes back and rejoins; one stopped by the run's end does not
-            "healthcheck": check(f"{r}/agent", host=h),
+            "healthcheck": check(*(f"{r}/agent" for r in robots), host=h),
             "stop_grace_period": "10s",
         }, h, router_ready)  # fmt: skip
     doc: dict = {"services": services}  # no top-level name: docker-compose 1.x refuses it (the project is the folder, or -p)
@@ -232,6 +243,7 @@ def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
     header = (
         f"# A simulated swarm of {len(s.scenario.robot_names())} robots ({s.controller}, "
         f"{'real time' if s.realtime else 'lockstep'}"
+        + (f", {s.agents_per_process} robots' agents per container" if s.agents_per_process > 1 else "")
         + (f", {s.hosts} hosts: a router per host's network, linked over 'link'" if s.hosts > 1 else "")
         + "), generated by swarm compose.\n"
         f"#   docker compose up --exit-code-from simulator      (or docker-compose up --exit-code-from simulator)\n"

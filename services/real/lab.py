@@ -57,6 +57,7 @@ class LabSettings:
     force: bool = False
     start_timeout: float = 60.0  # [s] for every robot's first pose
     status_every: float = 10.0
+    view: str | None = None  # swarm lab --view HOST:PORT: the browser viewer (services/view) on the lab's session
 
 
 @dataclass
@@ -280,6 +281,10 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
         if s.record is not None:
             meta = manifest(agents_scn, lab.controller, "realtime", lab.swarm) | {"lab_toml": encode_lab(lab), "fake_lab": str(s.fake)}
             recorder = stack.enter_context(RecorderThread(sess, s.record, lab.swarm, meta))
+        if s.view is not None:  # swarm lab --view: the viewer beside the lab, its URL printed; stopped with the stack
+            from services.view.server import open_viewer
+
+            stack.enter_context(open_viewer(sess, lab.swarm, s.view))
         groups: list[AgentProcesses] = []
 
         def output(name: str):

@@ -1,4 +1,5 @@
-"""``swarm sim``: the main job. An embedded Zenoh router, the simulator, and one agent *process* per robot.
+"""``swarm sim``: the main job. An embedded Zenoh router, the simulator, and one agent *process* per robot
+(or, with ``agents_per_process`` K > 1, one agent host process per K robots: :mod:`agents.host`).
 
 The agents are fresh interpreters (``python -m services.cli agent ...``), never forks: a forked
 child of a process with an open Zenoh session inherits a dead session. Everything the launcher
@@ -29,6 +30,7 @@ from typing import IO
 import numpy as np
 
 from agents.core.world import CONVERGED_RMSE, time_below
+from agents.settings import host_groups as agent_groups
 from services.config.paths import OutputLock, writable_dir, writable_file
 from services.config.runtime import PARENT_FD_ENV, free_tcp_port, lifeline, session
 from services.config.scenario import Scenario, encode_scenario
@@ -56,6 +58,12 @@ class LaunchSettings:
     agent_extra: list[str] = field(default_factory=list)
     force: bool = False  # share an output folder another run holds
     orphan_timeout: float = 30.0
+    view: str | None = None  # swarm sim --view HOST:PORT: the browser viewer (services/view) on the launcher's session
+    agents_per_process: int = 1  # K > 1: one agent host process per K robots (r0..rK-1, rK..r2K-1, ...)
+
+    def __post_init__(self) -> None:
+        if int(self.agents_per_process) < 1:
+            raise ValueError(f"agents per process must be >= 1, not {self.agents_per_process}")
 
 
 def fresh_swarm_name() -> str:
@@ -90,10 +98,13 @@ class LaunchResult(SimResult):
         return super().faults() + (["the recording failed"] if self.recording_failed else [])
 
 
-def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: Path) -> list[str]:
+def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scenario_file: Path) -> list[str]:
+    """One agent process: ``--robot R`` for one robot (as deployed on a robot), ``--robots R0,R1,...`` for a host."""
+    robots = [robot] if isinstance(robot, str) else list(robot)
+    who = ["--robot", robots[0]] if len(robots) == 1 else ["--robots", ",".join(robots)]
     return [
         sys.executable, "-m", "services.cli", "agent",
-        "--robot", robot,
+        *who,
         "--scenario", str(scenario_file),
         "--controller", s.controller,
         "--clock", s.clock,
@@ -109,7 +120,8 @@ def agent_command(s: LaunchSettings, robot: str, endpoint: str, scenario_file: P
 
 class AgentProcesses:
     """The agent processes of a run (or any group of a run's processes, named by ``what``); a context
-    manager that terminates every one of them on exit."""
+    manager that terminates every one of them on exit. ``commands``: process name (its robot, or its
+    robots ``r0-r2`` for a host) -> command line."""
 
     def __init__(self, commands: dict[str, list[str]], output=None, what: str = "agent process") -> None:
         self.what = what
@@ -218,7 +230,8 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
     """Run the whole swarm; returns the simulator's result. Agents are terminated at the end.
 
     progress(step, t, poses): after each step. on_agents(procs): once the agent processes are started.
-    agent_output(robot) -> file object for that agent's stderr and stdout (default: inherited).
+    agent_output(name) -> file object for that agent process's stderr and stdout (default: inherited); the name is
+    its robot, or with ``agents_per_process`` > 1 its robots' (:func:`agents.settings.host_groups`: ``r0-r2``).
     finish(result) -> text: writes the run's files while the output folder is still locked; kept in ``result.report``.
     """
     check_settings(s)
@@ -244,7 +257,12 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
         # first the simulator: it refuses a swarm another simulator runs before anything is written or started
         sim = stack.enter_context(Simulator(sess, sim_settings))
         recorder = stack.enter_context(RecorderThread(sess, s.record, s.swarm, run_manifest(s))) if s.record is not None else None
-        commands = {robot: agent_command(s, robot, endpoint, scenario_file) for robot in s.scenario.robot_names()}
+        if s.view is not None:  # swarm sim --view: the viewer beside the run, its URL printed; stopped with the stack
+            from services.view.server import open_viewer
+
+            stack.enter_context(open_viewer(sess, s.swarm, s.view))
+        groups = agent_groups(s.scenario.robot_names(), s.agents_per_process)
+        commands = {name: agent_command(s, robots, endpoint, scenario_file) for name, robots in groups.items()}
         agents = stack.enter_context(AgentProcesses(commands, agent_output))
         if on_agents is not None:
             on_agents(agents.procs)
