@@ -85,6 +85,15 @@ def test_secure_every_process_is_an_identity_of_its_own(tmp_path: Path) -> None:
         assert cmd[cmd.index("--zenoh-config") + 1] == f"/config/secure/clients/{identity}.json5", cmd
         assert "--connect" not in cmd and "--mode" not in cmd  # TLS endpoint and client mode come from the identity's file
         assert "/config/secure/clients/status.json5" in s[name]["healthcheck"]["test"]
+    # each container holds its own identity's secrets (and the read-only status identity of its health check), no other's
+    for name, identity in [("agent-r0", "r0"), ("agent-r1", "r1"), ("simulator", "simulator"), ("router", "router")]:
+        seen = {m["target"] for m in s[name]["volumes"]}
+        assert f"/config/secure/keys/{identity}-key.pem" in seen and "/config/secure/keys/status-key.pem" in seen, seen
+        others = [p for p in seen if "/keys/" in p or "/clients/" in p or "usrpwd" in p]
+        allowed = {f"/config/secure/keys/{identity}-key.pem", "/config/secure/keys/status-key.pem", "/config/secure/clients/status.json5",
+                   f"/config/secure/clients/{identity}.json5", "/config/secure/usrpwd.txt" if identity == "router" else ""}  # fmt: skip
+        assert set(others) <= allowed, (name, sorted(set(others) - allowed))
+        assert all(m["read_only"] for m in s[name]["volumes"] if m["target"].startswith("/config"))
     secure = tmp_path / "compose-config" / "secure"
     router = (secure / "router.json5").read_text()
     assert '"default_permission": "deny"' in router and "swarm/compose/r2/cmd_vel" in router and "tls/0.0.0.0:7447" in router

@@ -257,6 +257,11 @@ def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, im
     finally:
         docker("rm", "--force", stranger)
     assert plain.returncode == 1 and "cannot open a zenoh client session" in plain.stdout, plain.stdout + plain.stderr
+    # inside robot r0's container: its own key and the read-only status identity's, nobody else's
+    (agent0,) = p.containers("agent-r0")
+    for folder, own in (("keys", ["r0-key.pem", "status-key.pem"]), ("clients", ["r0.json5", "status.json5"])):
+        seen = docker("exec", agent0, "ls", f"/config/secure/{folder}")
+        assert seen.returncode == 0 and sorted(seen.stdout.split()) == own, seen.stdout + seen.stderr
     rc = p.wait(400)
     assert rc == 0, p.text()[-6000:]
     rmse = analyze(p.dir / "recordings" / "run.mcap", tmp_path / "analysis")

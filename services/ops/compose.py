@@ -120,6 +120,21 @@ def compose_document(s: ComposeSettings) -> dict:
     names = s.scenario.robot_names()
     routers = router_names(s)
     config = {"type": "bind", "source": f"./{CONFIG_DIR}", "target": "/config", "read_only": True}
+
+    def mounts(identity: str) -> list[dict]:
+        """What a service's container sees under /config: everything, or (secure) the scenario and its own
+        identity's secrets only, plus the read-only ``status`` identity its health check uses; never another
+        identity's key or password."""
+        if not s.secure:
+            return [config]
+        files = ["scenario.toml", f"{SECURE}/certs/ca.pem"]
+        for who in dict.fromkeys([identity, "status"]):
+            if who == "router":
+                files += [f"{SECURE}/router.json5", f"{SECURE}/usrpwd.txt"]
+            else:
+                files.append(f"{SECURE}/clients/{who}.json5")
+            files += [f"{SECURE}/certs/{who}.pem", f"{SECURE}/keys/{who}-key.pem"]
+        return [{"type": "bind", "source": f"./{CONFIG_DIR}/{f}", "target": f"/config/{f}", "read_only": True} for f in files]
     env = {"PYTHONUNBUFFERED": "1", **s.extra_env}
     multi = s.hosts > 1
 
@@ -142,12 +157,12 @@ def compose_document(s: ComposeSettings) -> dict:
     for k, name in enumerate(routers):
         cfg_file = f"/config/{SECURE}/router.json5" if s.secure else f"/config/{name}.json5"
         if s.router == "zenohd":
-            router: dict = {"image": s.zenohd_image, "command": ["-c", cfg_file], "volumes": [config]}
+            router: dict = {"image": s.zenohd_image, "command": ["-c", cfg_file], "volumes": mounts("router")}
         else:
             router = {
                 "image": s.image,
                 "command": ["router", "--zenoh-config", cfg_file, "--log-level", s.log_level],
-                "volumes": [config],
+                "volumes": mounts("router"),
                 "environment": env,
                 "healthcheck": _status_check(interval="5s", router="127.0.0.1") if not s.secure else check(interval="5s"),
             }
@@ -162,7 +177,7 @@ def compose_document(s: ComposeSettings) -> dict:
         "image": s.image,
         "command": ["simulator", "--scenario", "/config/scenario.toml", "--controller", s.controller, *clock,
                     "--wait-agents", f"{s.wait_agents:g}", *client(0, "simulator")],
-        "volumes": [config],
+        "volumes": mounts("simulator"),
         "environment": env,
         "restart": "no",
         "healthcheck": check("world/simulator"),
@@ -172,7 +187,7 @@ def compose_document(s: ComposeSettings) -> dict:
         services["recorder"] = placed({
             "image": s.image,
             "command": ["record", "/recordings/run.mcap", *client(0, "recorder")],
-            "volumes": [config, {"type": "bind", "source": f"./{RECORDINGS}", "target": "/recordings"}],
+            "volumes": [*mounts("recorder"), {"type": "bind", "source": f"./{RECORDINGS}", "target": "/recordings"}],
             "environment": env,
             "restart": "no",  # a restarted recorder would start its file again: a lost recorder is a lost recording, said by its exit
             "healthcheck": check("world/recorder", interval="5s"),
@@ -186,7 +201,7 @@ def compose_document(s: ComposeSettings) -> dict:
             "image": s.image,
             "command": ["agent", *who, "--scenario", "/config/scenario.toml", "--controller", s.controller,
                         "--clock", "realtime" if s.realtime else "lockstep", *client(h, robots[0])],
-            "volumes": [config],
+            "volumes": mounts(robots[0]),
             "environment": env,
             "restart": "on-failure",  # a crashed agent comes back and rejoins; one stopped by the run's end does not
             "healthcheck": check(*(f"{r}/agent" for r in robots), host=h),
