@@ -110,41 +110,31 @@ def strict_float(s: str) -> float | None:
     return v if math.isfinite(v) else None  # "1e999" overflows to inf
 
 
-class NmeaParser:
-    """Incremental parser of one connection's stream.
+class DollarLines:
+    """The framing both line protocols here share (SwisTrack's NMEA stream, the range-and-bearing board's):
+    ``$``-started lines ending in ``\\n`` or ``\\r\\n``, an optional ``*HH`` checksum verified when present,
+    printable ASCII only, at most ``max_line`` bytes between ``$`` and the line end (bounded memory).
 
-    ``stats`` (all present from the start): ``lines`` (messages seen, whatever became of them),
-    ``frames`` (emitted), ``bad_checksum``, ``malformed`` (wrong field count or syntax, bad bytes,
-    cut by the next ``$``, a step message outside a frame), ``overlong`` (more than :data:`MAX_LINE`
-    bytes), ``unknown`` (a command this parser does not know), ``cut_frames`` (a frame discarded by a
-    new ``$STEP_START`` or by :meth:`reset`), ``noise_bytes`` (bytes outside any ``$`` message).
-    Every line counted in ``lines`` is either used, silently ignored, or in exactly one of
-    ``bad_checksum``, ``malformed``, ``overlong``, ``unknown``.
+    Counts ``lines``, ``bad_checksum``, ``malformed`` (bad checksum syntax, control or non-ASCII bytes, a
+    message cut by the next ``$``), ``overlong`` and ``noise_bytes`` (bytes outside any message) in ``stats``
+    (which the subclass creates with its own counters); hands each good line's comma-separated fields to
+    :meth:`_message`, which appends what it makes to ``_out``.
     """
 
-    def __init__(self, layout: str = "2011") -> None:
-        if layout not in LAYOUTS:
-            raise ValueError(f"unknown $PARTICLE layout {layout!r}: expected one of {LAYOUTS}")
-        self.layout = layout
-        self.stats: dict[str, int] = {k: 0 for k in COUNTERS}
+    def __init__(self, stats: dict[str, int], max_line: int) -> None:
+        self.stats = stats
+        self.max_line = max_line
         self._buf: bytearray | None = None  # the message being read (after its '$'); None between messages
         self._skip = False  # discarding the rest of an overlong line
-        self._number: int | None = None
-        self._particles: list[Particle] | None = None  # the open frame's; None outside a frame
-        self._out: list[Frame] = []
+        self._out: list = []
 
-    def reset(self) -> None:
-        """The connection was lost: a frame in progress is discarded (counted in ``cut_frames``) and a
-        partial line dropped, so nothing from the old connection is glued to the new one."""
-        if self._particles is not None:
-            self.stats["cut_frames"] += 1
-        self._particles = None
-        self._number = None
+    def _drop_partial(self) -> None:
+        """A lost connection: a partial line is dropped, so nothing of the old one is glued to the new one."""
         self._buf = None
         self._skip = False
 
-    def feed(self, data: bytes) -> list[Frame]:
-        """Parse the next bytes of the stream; the frames completed by them, oldest first. Never raises."""
+    def feed(self, data: bytes) -> list:
+        """Parse the next bytes of the stream; what they completed, oldest first. Never raises."""
         data = bytes(data)
         i, n = 0, len(data)
         while i < n:
@@ -173,7 +163,7 @@ class NmeaParser:
         assert buf is not None
         # Look no further than one byte past the longest legal body (+1 for a '\r'), so a line that
         # never ends costs bounded memory and is detected as soon as it is too long.
-        end = min(len(data), i + MAX_LINE + 2 - len(buf))
+        end = min(len(data), i + self.max_line + 2 - len(buf))
         nl = data.find(b"\n", i, end)
         dollar = data.find(b"$", i, nl if nl >= 0 else end)
         if dollar >= 0:  # a new message before this one ended: the sender restarted mid-line
@@ -188,7 +178,7 @@ class NmeaParser:
             self._line(bytes(buf))
             return nl + 1
         buf += data[i:end]
-        if len(buf) > MAX_LINE + 1:
+        if len(buf) > self.max_line + 1:
             self.stats["lines"] += 1
             self.stats["overlong"] += 1
             self._buf = None
@@ -201,7 +191,7 @@ class NmeaParser:
         st["lines"] += 1
         if body.endswith(b"\r"):
             body = body[:-1]
-        if len(body) > MAX_LINE:
+        if len(body) > self.max_line:
             st["overlong"] += 1
             return
         star = body.rfind(b"*")
@@ -215,10 +205,50 @@ class NmeaParser:
             if int(hh, 16) != checksum(body):
                 st["bad_checksum"] += 1
                 return
-        if not PRINTABLE.fullmatch(body):  # control or non-ASCII bytes: not from a SwisTrack server
+        if not PRINTABLE.fullmatch(body):  # control or non-ASCII bytes: not from a SwisTrack server or the board
             st["malformed"] += 1
             return
-        fields = body.decode("ascii").split(",")
+        self._message(body.decode("ascii").split(","))
+
+    def _message(self, fields: list[str]) -> None:
+        raise NotImplementedError
+
+
+class NmeaParser(DollarLines):
+    """Incremental parser of one connection's stream.
+
+    ``stats`` (all present from the start): ``lines`` (messages seen, whatever became of them),
+    ``frames`` (emitted), ``bad_checksum``, ``malformed`` (wrong field count or syntax, bad bytes,
+    cut by the next ``$``, a step message outside a frame), ``overlong`` (more than :data:`MAX_LINE`
+    bytes), ``unknown`` (a command this parser does not know), ``cut_frames`` (a frame discarded by a
+    new ``$STEP_START`` or by :meth:`reset`), ``noise_bytes`` (bytes outside any ``$`` message).
+    Every line counted in ``lines`` is either used, silently ignored, or in exactly one of
+    ``bad_checksum``, ``malformed``, ``overlong``, ``unknown``.
+    """
+
+    def __init__(self, layout: str = "2011") -> None:
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown $PARTICLE layout {layout!r}: expected one of {LAYOUTS}")
+        super().__init__({k: 0 for k in COUNTERS}, MAX_LINE)
+        self.layout = layout
+        self._number: int | None = None
+        self._particles: list[Particle] | None = None  # the open frame's; None outside a frame
+
+    def reset(self) -> None:
+        """The connection was lost: a frame in progress is discarded (counted in ``cut_frames``) and a
+        partial line dropped, so nothing from the old connection is glued to the new one."""
+        if self._particles is not None:
+            self.stats["cut_frames"] += 1
+        self._particles = None
+        self._number = None
+        self._drop_partial()
+
+    def feed(self, data: bytes) -> list[Frame]:
+        """Parse the next bytes of the stream; the frames completed by them, oldest first. Never raises."""
+        return super().feed(data)
+
+    def _message(self, fields: list[str]) -> None:
+        st = self.stats
         cmd = fields[0]
         if cmd == "STEP_START":
             if self._particles is not None:  # the previous step's STEP_STOP was lost
