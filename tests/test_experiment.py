@@ -69,6 +69,21 @@ def test_block_records_trajectory_of_first_run() -> None:
     np.testing.assert_allclose(pairwise_rmse(blk.trajectory), blk.rmse[0])
 
 
+def test_pairwise_rmse_is_the_root_mean_square_over_every_pair() -> None:
+    """The centroid form equals the definition (every pair's distance), for spread-out swarms, tight clusters far
+    from the origin (where a naive sum of squares would cancel) and batches of runs."""
+    from agents.core.world import pairwise_rmse
+
+    rng = np.random.default_rng(3)
+    for shape, scale, offset in (((5, 4, 3), 2.0, 0.0), ((3, 256, 3), 8.0, 0.0), ((4, 7, 3), 1e-4, 1e3), ((2, 3, 2, 3), 1.0, -5.0)):
+        pose = offset + scale * rng.normal(size=shape)
+        n = shape[-2]
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+        d2 = np.stack([np.sum((pose[..., i, :2] - pose[..., j, :2]) ** 2, axis=-1) for i, j in pairs], axis=-1)
+        np.testing.assert_allclose(pairwise_rmse(pose), np.sqrt(d2.mean(axis=-1)), rtol=1e-9)
+    assert pairwise_rmse(np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 1.0]])) == 5.0
+
+
 def test_formation_and_pursuit_profiles_behave() -> None:
     sq = run_experiment(_small("square", runs=10, duration=40.0), jobs=1)
     # converged square of diagonal 0.6: pair distances 4 x 0.424 and 2 x 0.6 -> RMSE sqrt((4*0.18+2*0.36)/6) = 0.49

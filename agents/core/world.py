@@ -131,9 +131,12 @@ def pairwise_rmse(pose: NDArray) -> NDArray:
     pose: (..., N, 3) -> (...).
     """
     n = pose.shape[-2]
-    i, j = np.triu_indices(n, 1)
-    d2 = (pose[..., i, 0] - pose[..., j, 0]) ** 2 + (pose[..., i, 1] - pose[..., j, 1]) ** 2
-    return np.sqrt(d2.mean(axis=-1))
+    # sum over pairs i < j of |p_i - p_j|^2 = N sum_i |p_i - c|^2 (c the centroid): O(N) instead of N(N-1)/2
+    # pairs (a 256-robot run's curve took 6 s the pairwise way); no cancellation, the centroid is subtracted first
+    xy = pose[..., :2]
+    d = xy - xy.mean(axis=-2, keepdims=True)
+    spread = np.einsum("...nc,...nc->...", d, d)
+    return np.sqrt(2.0 * spread / (n - 1))
 
 
 CONVERGED_RMSE = 0.2  # [m] the swarm counts as gathered below this pairwise RMSE (the summaries' threshold)

@@ -48,7 +48,9 @@ class LaunchSettings:
     swarm: str = "demo"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    agent_mode: str = "peer"
+    # clients of the router: peers would also link to each other (N^2 links through gossip), and past ~100 agent
+    # processes those links' set-up times out and agents never come up; a client has the one link to the router
+    agent_mode: str = "client"
     out: Path = Path("out/sim")
     tick_timeout: float = SimulatorSettings.tick_timeout
     wait_agents: float = SimulatorSettings.wait_agents
