@@ -10,7 +10,13 @@ run is stopped there); start-up is not counted. Beside each rate: CPU per step o
 and embedded router) and of the agent processes (steadier than the rate on a shared machine), and the
 load average.
 
+With ``--realtime``: real time at the 64 ms period instead, the share of missed control periods (an agent
+loop waking a period or more late) at 64, 128 and 256 robots with K = N/2 (two agent processes, one per
+core), beside one process per robot at 64 (larger swarms of one process per robot do not come up on
+2 cores); counted once every robot's agent has logged its first status line. Target: 256 robots under 1 %.
+
     python bench/agent_host.py [--quick] [--robots 32,64,128] [--per-process auto|K,K,...] [--cap 30]
+    python bench/agent_host.py --realtime [--robots 64,128,256] [--seconds 30]
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bus import realtime_scenario  # noqa: E402  (the same swarm as bus.py's real-time figure)
+from bus import realtime, realtime_scenario  # noqa: E402  (the same swarm as bus.py's real-time figure)
 
 from agents.core.kinematics import DEFAULT_DT  # noqa: E402
 from services.sim.launcher import LaunchSettings, launch  # noqa: E402
@@ -99,6 +105,27 @@ def neighbours(n: int) -> str:
     return f"{deg.mean():.1f} neighbours on average (max {deg.max()}, {int(deg.sum())} filters of 512 particles)"
 
 
+def realtime_figures(sizes: list[int], seconds: float, baseline: bool, per_process: str) -> None:
+    """Missed periods at the 64 ms period per swarm size, hosted (K = N/2 unless given) and one process per robot at 64."""
+    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; real time, {seconds:g} s per run", flush=True)
+    rows = []
+    for n in sizes:
+        print(f"{n} robots: {neighbours(n)}", flush=True)
+        ks = [max(2, n // 2)] if per_process == "auto" else [int(x) for x in per_process.split(",")]
+        for k in ks + ([1] if baseline and n <= 64 else []):
+            t0 = time.perf_counter()
+            share, periods, missed = realtime(n, seconds, per_process=k)
+            who = "one process per robot" if k == 1 else f"{k:3d} per process ({-(-n // k)} processes)"
+            print(f"  {n} robots, {who}: {100 * share:.2f}% missed periods ({missed} of {periods}); "
+                  f"{time.perf_counter() - t0:.0f} s wall; load average {os.getloadavg()[0]:.1f}", flush=True)  # fmt: skip
+            rows.append((n, k, share))
+    print("\nsummary (missed control periods at 64 ms)")
+    for n, k, share in rows:
+        who = "one process per robot" if k == 1 else f"K = {k}"
+        target = f"; target < 1%: {'met' if share < 0.01 else 'MISSED'}" if n == 256 and k > 1 else ""
+        print(f"  {n:3d} robots, {who}: {100 * share:.2f}%{target}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="32 and 64 robots, 10 s per measurement")
@@ -106,7 +133,12 @@ def main() -> None:
     ap.add_argument("--per-process", default="auto", help="K values to try (default: N/2, N/4 and N/8)")
     ap.add_argument("--cap", type=float, default=None, help="wall seconds per measurement (default 30; --quick 10)")
     ap.add_argument("--no-baseline", action="store_true", help="skip one process per robot")
+    ap.add_argument("--realtime", action="store_true", help="missed periods in real time (default sizes 64,128,256)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="--realtime: simulated seconds per run (default 30)")
     args = ap.parse_args()
+    if args.realtime:
+        realtime_figures([int(x) for x in (args.robots or "64,128,256").split(",")], args.seconds, not args.no_baseline, args.per_process)
+        return
     sizes = [int(x) for x in (args.robots or ("32,64" if args.quick else "32,64,128")).split(",")]
     cap = args.cap or (10.0 if args.quick else 30.0)
     print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; cap {cap:g} s per measurement", flush=True)

@@ -98,32 +98,39 @@ def realtime_scenario(n: int, seed: int = 0) -> Scenario:
     )
 
 
-STATUS = re.compile(r"^(\S+ \S+) swarm\.agent INFO \S+: (?:status|final) periods (\d+), steps \d+, .* missed periods (\d+)")
+STATUS = re.compile(r"^(\S+ \S+) swarm\.agent INFO (\S+): (?:status|final) periods (\d+), steps \d+, .* missed periods (\d+)")
 
 
-def realtime(n: int, seconds: float) -> tuple[float, int, int]:
-    """(share of missed periods, periods, missed) over the window after every agent logged its first status."""
+def realtime(n: int, seconds: float, per_process: int = 1) -> tuple[float, int, int]:
+    """(share of missed periods, periods, missed) over the window after every robot's agent logged its first
+    status; ``per_process`` robots per agent process (an agent host logs a status line per robot)."""
     scn = msgspec.structs.replace(realtime_scenario(n), duration=seconds)
+    series: dict[str, list[tuple[float, int, int]]] = {r: [] for r in scn.robot_names()}
     with tempfile.TemporaryDirectory() as d:
-        logs = {r: open(Path(d) / f"{r}.log", "w") for r in scn.robot_names()}
+        logs: dict[str, object] = {}
+
+        def output(process: str):
+            logs[process] = open(Path(d) / f"{process}.log", "w")
+            return logs[process]
+
         try:
             launch(
-                LaunchSettings(scenario=scn, clock="realtime", out=Path(d), log_level="info", status_every=2.0),
+                LaunchSettings(scenario=scn, clock="realtime", out=Path(d), log_level="info", status_every=2.0, agents_per_process=per_process),
                 threading.Event(),
-                agent_output=lambda r: logs[r],
+                agent_output=output,
             )
         finally:
             for f in logs.values():
-                f.close()
-        series = {}
-        for r in logs:
-            rows = []
-            for line in (Path(d) / f"{r}.log").read_text().splitlines():
+                f.close()  # type: ignore[attr-defined]
+        for process in logs:
+            for line in (Path(d) / f"{process}.log").read_text().splitlines():
                 m = STATUS.match(line)
-                if m:
-                    rows.append((datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp(), int(m.group(2)), int(m.group(3))))
-            series[r] = rows
-    start = max(rows[0][0] for rows in series.values() if rows)  # every agent running by then
+                if m and m.group(2) in series:
+                    stamp = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+                    series[m.group(2)].append((stamp, int(m.group(3)), int(m.group(4))))
+    if not all(series.values()):
+        raise RuntimeError(f"no status line from {sorted(r for r, rows in series.items() if not rows)}: their agents never ran")
+    start = max(rows[0][0] for rows in series.values())  # every agent running by then
     periods = missed = 0
     for rows in series.values():
         after = [row for row in rows if row[0] >= start]
