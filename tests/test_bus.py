@@ -48,49 +48,19 @@ def test_lockstep_swarm_of_processes_converges_and_reproduces_the_in_process_run
     assert bad.size == 0, f"bus run ({per_process} per process) departs from the in-process run at step {bad[0]} by {diff[bad[0]]:.3e} m"
 
 
-def _alone(scn, controller: str) -> np.ndarray:
-    """The in-process reference with each robot's core as its own agent process sizes it: one slot per neighbour
-    of its own (``run_single`` pads every robot to the largest degree, which an agent process does not; on a
-    graph whose robots have as many neighbours each, the two are the same)."""
-    from agents.core.agent_step import AgentCore
-    from agents.core.belief import Observations
-    from agents.core.seeding import agent_generator, world_generators
-    from agents.core.world import World
-
-    rng_init, rng_world = world_generators(scn.seed, 0, controller)
-    world = World(scn.world_config(), 1, rng_init)
-    n = scn.world.robots
-    widths = world.slot_valid.sum(axis=1)
-    cores = [AgentCore(scn.agent_config(controller), np.ones((1, int(w)), bool)) for w in widths]
-    rngs = [agent_generator(scn.seed, 0, controller, i) for i in range(n)]
-    poses = np.empty((scn.steps + 1, n, 3))
-    poses[0] = world.pose[0]
-    for k in range(scn.steps):
-        obs = world.sense(rng_world)
-        odom = world.odometry()
-        u, w = np.zeros(n), np.zeros(n)
-        for i, core in enumerate(cores):
-            mine = obs.agent == i
-            out = core.step(world.t, odom[i : i + 1], Observations(np.zeros(int(mine.sum()), np.intp), obs.slot[mine], obs.z[mine]), rngs[i])
-            u[i], w[i] = out.u[0], out.omega[0]
-        world.step(u, w)
-        poses[k + 1] = world.pose[0]
-    return poses
-
-
 RANGE_POSES = [(0.0, 0.0, 0.3), (1.0, 0.1, -2.0), (2.0, -0.1, 1.0), (0.9, 1.0, 2.5), (2.1, 1.1, -0.5), (0.1, 1.2, 0.0)]
 
 
 @pytest.mark.parametrize("per_process", [1, 3, 6])
 def test_hosts_of_robots_with_different_neighbour_sets_reproduce_their_own_processes(tmp_path: Path, per_process: int) -> None:
     """A range-limited graph (2 or 3 neighbours each): in a host the rows are padded to the widest robot, and each
-    robot still draws and sums exactly what its own process does."""
+    robot still draws and sums exactly what its own process does, which ``run_single`` computes."""
     world = WorldSection(robots=6, arena=3.0, graph="range", graph_range=1.25, initial_poses=RANGE_POSES)
     scn = _scn(20.0, world=world)
     assert sorted(set(scn.world_config().adjacency.sum(axis=1))) == [2, 3]  # type: ignore[union-attr]
     res = launch(LaunchSettings(scenario=scn, controller="bayesian", out=tmp_path, agents_per_process=per_process), threading.Event())
     assert res.stats["missing_twists"] == 0 and res.stats["twists"] == 6 * scn.steps
-    ref = _alone(scn, "bayesian")
+    ref = run_single(scn, "bayesian")
     diff = np.abs(res.poses - ref).max(axis=(1, 2))
     bad = np.flatnonzero(diff > 1e-12)
     assert bad.size == 0, f"bus run ({per_process} per process) departs from its robots' own cores at step {bad[0]} by {diff[bad[0]]:.3e} m"

@@ -26,6 +26,7 @@ from agents.core.agent_step import CONTROLLERS, AgentCore
 from agents.core.belief import Observations
 from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
 from agents.core.world import CONVERGED_RMSE, World, pairwise_rmse, time_below
+from agents.neighbors import Neighbors
 from services.config.scenario import Scenario
 from services.offline.executor import Executor, ProcessPoolExecutor
 
@@ -208,21 +209,52 @@ def run_experiment(
     return assemble(scn, controllers, results, wall, block_runs, ex.workers)
 
 
+@dataclass
+class RobotAgent:
+    """One robot's agent as its own process has it: core (a batch of one, one slot per neighbour of its own),
+    generator (its random stream), and slot_of (K,): its slot of the neighbour in the world's slot k (-1: padding)."""
+
+    robot: str
+    core: AgentCore
+    generator: np.random.Generator
+    slot_of: NDArray[np.intp]
+
+
+def robot_agents(scn: Scenario, controller: str, world: World, block: int = 0) -> list[RobotAgent]:
+    """Every robot's agent of ``world`` (one world of ``scn``), built as its agent process builds it:
+    :meth:`Scenario.agent_wiring` (neighbours in the graph's order, formation distances [m] by name,
+    stream index) and :class:`agents.neighbors.Neighbors` (the core sized to those neighbours), with the
+    stream of ``block`` (:mod:`agents.core.seeding`)."""
+    names = scn.robot_names()
+    cfg = scn.agent_config(controller)
+    agents: list[RobotAgent] = []
+    for i, robot in enumerate(names):
+        neighbors, distance, index = scn.agent_wiring(robot)
+        nb = Neighbors(robot, cfg, neighbors, distance)
+        # the simulator names each reading's neighbour by the world's slot table and the agent looks the name
+        # up in its own slots: the same lookup, done once
+        own = np.array([nb.slots.get(names[j], -1) for j in world.slot_neighbor[i]], np.intp)
+        slot_of = np.where(world.slot_valid[i], own, -1)
+        agents.append(RobotAgent(robot, nb.core, agent_generator(scn.seed, block, controller, index), slot_of))
+    return agents
+
+
 def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None = None) -> NDArray:
     """One world, one :class:`AgentCore` of batch 1 per robot, each with its own generator.
 
     This is exactly what a lockstep run over the bus computes (simulator + one agent process per
-    robot); it is the reference the distributed run must reproduce. Returns poses (T + 1, N, 3).
+    robot, or agent hosts of several); it is the reference the distributed run must reproduce.
+    Each robot's core is its agent process's (:func:`robot_agents`): one slot per neighbour of its
+    own. The width matters: what a core draws from its generator depends on it, so padding every
+    robot to the world's widest (as :func:`run_block`'s batch does) would depart from the bus run
+    on a graph whose robots have different neighbour counts; on a graph whose robots have as many
+    neighbours each the two are the same. ``block`` selects the world and agent streams; ``steps``
+    defaults to the scenario's. Returns poses (T + 1, N, 3) [m, m, rad].
     """
     rng_init, rng_world = world_generators(scn.seed, block, controller)
     world = World(scn.world_config(), 1, rng_init)
-    n = scn.world.robots
-    distance = scn.formation_distances(world.slot_neighbor) if scn.agent.law == "formation" else None
-    agents = [
-        AgentCore(scn.agent_config(controller), world.slot_valid[i : i + 1], None if distance is None else distance[i : i + 1])
-        for i in range(n)
-    ]
-    rngs = [agent_generator(scn.seed, block, controller, i) for i in range(n)]
+    agents = robot_agents(scn, controller, world, block)
+    n = len(agents)
     steps = scn.steps if steps is None else steps
     poses = np.empty((steps + 1, n, 3))
     poses[0] = world.pose[0]
@@ -230,10 +262,13 @@ def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None
         obs = world.sense(rng_world)
         odom = world.odometry()
         u, w = np.zeros(n), np.zeros(n)
-        for i, core in enumerate(agents):
+        for i, a in enumerate(agents):
             mine = obs.agent == i
-            sub = Observations(np.zeros(int(mine.sum()), np.intp), obs.slot[mine], obs.z[mine])
-            out = core.step(world.t, odom[i : i + 1], sub, rngs[i])
+            slots = a.slot_of[obs.slot[mine]]
+            if (slots < 0).any():
+                raise RuntimeError(f"robot {a.robot} observed a robot that is not its neighbour")
+            sub = Observations(np.zeros(slots.size, np.intp), slots, obs.z[mine])
+            out = a.core.step(world.t, odom[i : i + 1], sub, a.generator)
             u[i], w[i] = out.u[0], out.omega[0]
         world.step(u, w)
         poses[k + 1] = world.pose[0]
