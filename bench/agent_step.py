@@ -6,6 +6,16 @@ in the same run, interleaved, for 3 and 50 neighbours. The headline row is a rea
 step every 64 ms and each neighbour observed every 2 s with a random phase (the paper's 0.5 Hz),
 so about one step in ten carries a reading; the breakdown rows time steps without and with one.
 
+A second section times 64 hosted robots: one ``AgentCore`` whose batch has 64 rows, stepped with one
+generator per row (as ``agents.host.AgentHost`` does), on the same schedule, for 3 and 8 neighbours.
+Beside it, in the same run and interleaved step by step, the floor no implementation can beat: 64 other
+generators of the same kind (PCG64) drawing exactly the random numbers that step drew, each row in one call
+(as the step draws a full-width row) -- the prediction's float32 uniforms (2 x neighbours x 512 per row) --
+and one more call per row that resampled in that step, for its resampling offsets (one float64 per
+resampled cloud). The target (within 3x of the floor) is judged against these draws. A second reference
+draws the prediction's count as float32 ``standard_normal`` instead (what the random walk needs, without
+Box-Muller). Not in the floor: the normals of a cloud restarted from a reading (rare, and not counted).
+
     python bench/agent_step.py [--repeats N]
 """
 
@@ -21,6 +31,7 @@ from agents.core.agent_step import AgentConfig, AgentCore
 from agents.core.belief import Observations
 from agents.core.kinematics import DEFAULT_DT
 from agents.core.range_bearing import RangeBearingNoise
+from agents.core.seeding import agent_generator
 
 NOISE = RangeBearingNoise.diagonal(0.5, 0.14)
 P = 512
@@ -91,6 +102,58 @@ def bench(k: int, repeats: int, mode: str) -> tuple[float, float]:
     return float(np.median(ours)) / 1e3, float(np.median(base)) / 1e3
 
 
+HOSTED = 64
+
+
+def bench_hosted(k: int, steps: int) -> dict[str, float]:
+    """64 hosted robots of ``k`` neighbours each: per-robot median microseconds of the batched step, of its
+    random draws alone (the floor) and of the same count of float32 normals, each step and its draws
+    timed back to back (interleaved), plus the mean number of resampled clouds per step."""
+    a = HOSTED
+    cfg = AgentConfig(noise=NOISE, particles=P, walk_sigma=WALK)
+    core = AgentCore(cfg, np.ones((a, k), bool), widths=[k] * a)
+    rngs = [agent_generator(0, 0, "bayesian", i) for i in range(a)]  # the host's row generators
+    floor_rngs = [agent_generator(1, 0, "bayesian", i) for i in range(a)]  # same kind, their own streams
+    odom = np.zeros((a, 3))
+    agents, slots = np.divmod(np.arange(a * k), k)
+    reading = np.array([1.0, 0.3])
+    core.step(0.0, odom, Observations(agents, slots, np.tile(reading, (a * k, 1))), rngs)  # every cloud initialised
+    due = np.random.default_rng(2).uniform(0, 2.0, (a, k))
+    uniforms = np.zeros((a, 2, k, P), np.float32)  # as predict_rows draws a full-width row: its x half, then its y half
+    normals = np.zeros((a, 2, k, P), np.float32)
+    resamples = core.state.resamples.sum(axis=1)
+    step_ns, floor_ns, normal_ns, resampled = [], [], [], 0
+    for i in range(steps):
+        t = DEFAULT_DT * (i + 1)
+        seen = due <= t
+        due[seen] += 2.0
+        ag, sl = np.nonzero(seen)
+        obs = Observations(ag.astype(np.intp), sl.astype(np.intp), np.tile(reading, (len(ag), 1)))
+        t0 = time.perf_counter_ns()
+        core.step(t, odom, obs, rngs)
+        t1 = time.perf_counter_ns()
+        now = core.state.resamples.sum(axis=1)
+        clouds = now - resamples  # (A,) clouds each row resampled in this step: one offset each (systematic)
+        resamples = now
+        resampled += int(clouds.sum())
+        counts = clouds.tolist()
+        t2 = time.perf_counter_ns()
+        for r in range(a):  # one call per row for its 2 x k x P uniforms, one for its resampling offsets
+            rng = floor_rngs[r]
+            rng.random(dtype=np.float32, out=uniforms[r])
+            if counts[r]:
+                rng.random((counts[r], 1))
+        t3 = time.perf_counter_ns()
+        for r in range(a):
+            floor_rngs[r].standard_normal(dtype=np.float32, out=normals[r])
+        t4 = time.perf_counter_ns()
+        step_ns.append(t1 - t0)
+        floor_ns.append(t3 - t2)
+        normal_ns.append(t4 - t3)
+    per_robot = lambda ns: float(np.median(ns)) / 1e3 / a  # noqa: E731
+    return {"step": per_robot(step_ns), "floor": per_robot(floor_ns), "normal": per_robot(normal_ns), "resampled": resampled / steps}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=3000)
@@ -102,6 +165,17 @@ def main() -> None:
             o, b = bench(k, args.repeats if k == 3 else max(300, args.repeats // 5), mode)
             verdict = f"<= {target:g} us: {'met' if o <= target else 'MISSED'}" if mode == "schedule" else ""
             print(f"{k:10d} {label:>16s} {o:10.1f} {b:10.1f} {b / o:7.1f}x  {verdict}")
+    print()
+    print(f"{HOSTED} hosted robots, one batched step (one generator per row), 0.5 Hz schedule, per robot:")
+    print(f"{'neighbours':>10s} {'step [us]':>10s} {'floor [us]':>10s} {'ratio':>6s} {'normals [us]':>12s} {'ratio':>6s} {'resampled':>9s}  target")
+    for k in (3, 8):
+        r = bench_hosted(k, max(100, args.repeats // 10))
+        ratio = r["step"] / r["floor"]
+        verdict = f"within 3x of the floor: {'met' if ratio <= 3.0 else 'MISSED'}"
+        print(f"{k:10d} {r['step']:10.2f} {r['floor']:10.2f} {ratio:5.2f}x {r['normal']:12.2f} {r['step'] / r['normal']:5.2f}x {r['resampled']:9.1f}  {verdict}")
+    print("floor (the target's reference): the numbers the step draws, drawn alone -- per row one call for its")
+    print("2 x k x 512 float32 uniforms, one more for its resampling offsets when it resampled; normals: the prediction's")
+    print("count as float32 standard_normal, for reference only; resampled: clouds resampled per step, all rows")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ Two ways to give the random numbers:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -235,9 +236,11 @@ class AgentCore:
         observations (rejected at the boundary, state untouched).
         """
         odom = np.asarray(odom, dtype=np.float64)
-        if odom.shape != (self.n_agents, 3):
-            raise ValueError(f"odom must have shape ({self.n_agents}, 3), got {odom.shape}")
-        if not (np.isfinite(odom).all() and np.isfinite(t)):
+        a = self.slot_valid.shape[0]
+        if odom.shape != (a, 3):
+            raise ValueError(f"odom must have shape ({a}, 3), got {odom.shape}")
+        # (x.all() without the method's Python wrapper: a robot's own step is made of small calls like this one)
+        if not (np.logical_and.reduce(np.isfinite(odom), axis=None) and math.isfinite(t)):
             raise ValueError(f"non-finite odometry or time: t={t!r}, odom={odom.tolist()!r}")
         per_row = _per_row(rng)
         if per_row:
@@ -250,7 +253,7 @@ class AgentCore:
         if stepping is not None and stepping.shape != (self.n_agents,):
             raise ValueError(f"rows must be ({self.n_agents},) bool, got shape {stepping.shape}")
         if len(obs):
-            if not self.slot_valid[obs.agent, obs.slot].all():
+            if not np.logical_and.reduce(self.slot_valid[obs.agent, obs.slot], axis=None):
                 raise ValueError("observation for a neighbour slot the graph does not have")
             if stepping is not None and not stepping[obs.agent].all():
                 raise ValueError("observation for an agent that does not step now")
@@ -269,7 +272,7 @@ class AgentCore:
         if want_belief:
             belief = self.estimator.summary(self.state, odom, t)
             belief.valid &= self.slot_valid
-        return AgentOutput(u=u, omega=omega, belief=belief, active=m.valid.sum(axis=1))
+        return AgentOutput(u=u, omega=omega, belief=belief, active=np.add.reduce(m.valid, axis=1))  # m.valid.sum(axis=1)
 
     def _step_rows(
         self, t: float, odom: NDArray, obs: Observations, rngs: list[np.random.Generator], want_belief: bool, stepping: NDArray | None

@@ -9,7 +9,7 @@ change of ``odom`` and needs no per-particle rotation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +48,9 @@ class Moments:
     cos_a: NDArray
     sin_a: NDArray
     valid: NDArray[np.bool_]
+    # (2, A, K) whose halves px and sin_a are (views), when the estimator built them so: the rendezvous law then
+    # masks and sums both in one numpy call each (the same numbers). None: px and sin_a are separate arrays.
+    px_sin_a: NDArray | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass

@@ -31,6 +31,11 @@ class Gains:
 
 def rendezvous(m: Moments, gains: Gains) -> tuple[NDArray, NDArray]:
     """``u = K_u sum_j E[e cos a]``, ``omega = K_omega sum_j E[sin a]`` (Eq. 14; Eq. 6/10 on point estimates)."""
+    both = m.px_sin_a
+    if both is not None and m.px.base is both.base and m.sin_a.base is both.base:
+        # px and sin_a side by side: mask and sum both at once (each row's sum over its slots in the same order)
+        sums = np.add.reduce(np.where(m.valid, both, 0.0), axis=-1)
+        return gains.k_u * sums[0], gains.k_omega * sums[1]
     u = gains.k_u * np.where(m.valid, m.px, 0.0).sum(axis=-1)
     omega = gains.k_omega * np.where(m.valid, m.sin_a, 0.0).sum(axis=-1)
     return u, omega

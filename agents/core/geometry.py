@@ -54,6 +54,28 @@ def odom_to_relative(qx: NDArray, qy: NDArray, odom: NDArray) -> tuple[NDArray, 
     return rotate_to_local(dx, dy, np.cos(o[:, 2]).reshape(shape), np.sin(o[:, 2]).reshape(shape))
 
 
+def rotate_pairs_to_local(v: NDArray, c: NDArray, s: NDArray, x_out: NDArray, y_out: NDArray) -> None:
+    """:func:`rotate_to_local` of the vectors ``(v[0], v[1])``, ``(v[2], v[3])``, ... at once, in four numpy calls.
+
+    v: (2n, ...) stacked x, y, x, y, ...; c, s broadcast against ``v[0]``; x_out, y_out: (n, ...) arrays (views
+    of one array welcome) that receive ``x'[i] = c v[2i] + s v[2i+1]``, ``y'[i] = c v[2i+1] - s v[2i]``: the same
+    products and sums as :func:`rotate_to_local`, so the same numbers.
+    """
+    cv, sv = c * v, s * v
+    np.add(cv[0::2], sv[1::2], x_out)
+    np.subtract(cv[1::2], sv[0::2], y_out)
+
+
+def odom_to_relative_stacked(q: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
+    """:func:`odom_to_relative` of points stacked ``q = [qx, qy]`` (2, M, P) with odom (M, 3): the same numbers in
+    fewer numpy calls (both coordinates shifted, then scaled by cos and by sin, in one call each)."""
+    d = q - odom[:, :2].T[:, :, None]
+    c = np.cos(odom[:, 2])[:, None]
+    s = np.sin(odom[:, 2])[:, None]
+    cd, sd = c * d, s * d
+    return cd[0] + sd[1], cd[1] - sd[0]
+
+
 def relative_to_odom(px: NDArray, py: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
     """Robot-frame relative positions (M, ...) -> odometry-frame points ``o + R(theta) p``; odom (M, 3) per row."""
     shape = (-1,) + (1,) * (px.ndim - 1)

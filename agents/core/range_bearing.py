@@ -35,6 +35,16 @@ def relative_position(pose_i: NDArray, pose_j: NDArray) -> tuple[NDArray, NDArra
     return to_local(pose_j[..., 0] - pose_i[..., 0], pose_j[..., 1] - pose_i[..., 1], pose_i[..., 2])
 
 
+def _mod_two_pi(x: NDArray) -> NDArray:
+    """``np.mod(x, 2 pi)`` of a float array, the same numbers, about twice as fast: numpy's float remainder is C
+    ``fmod`` plus a correction, element by element in scalar code; here ``fmod`` and the correction are separate
+    passes, the correction vectorised (add the divisor where the remainder is negative; -0 becomes +0)."""
+    two_pi = x.dtype.type(2.0 * np.pi)
+    m = np.fmod(x, two_pi)
+    m += two_pi * (m < 0)
+    return m
+
+
 def check_finite_observation(z: NDArray, what: str = "observation") -> None:
     """Reject NaN/inf or negative ranges at the core's boundary with a clear error.
 
@@ -43,8 +53,8 @@ def check_finite_observation(z: NDArray, what: str = "observation") -> None:
     z = np.asarray(z)
     if z.shape[-1:] != (2,):
         raise ValueError(f"{what}: expected [..., 2] = [range, bearing], got shape {z.shape}")
-    if np.isfinite(z).all() and (z[..., 0] >= 0).all():
-        return
+    if np.logical_and.reduce(np.isfinite(z), axis=None) and np.logical_and.reduce(z[..., 0] >= 0, axis=None):
+        return  # (x.all() without the method's Python wrapper: this runs on every reading)
     if not np.all(np.isfinite(z)):
         bad = np.argwhere(~np.isfinite(z))[0]
         raise ValueError(f"{what}: non-finite value {z[tuple(bad)]!r} at index {tuple(int(b) for b in bad)}")
@@ -149,10 +159,11 @@ class RangeBearingNoise:
         dt = e.dtype
         ze = z[..., 0].astype(dt)
         da = z[..., 1].astype(dt) - alpha
-        da = np.pi - np.mod(np.pi - da, 2.0 * np.pi)  # wrapped to (-pi, pi], as wrap_angle
+        da = np.pi - _mod_two_pi(np.pi - da)  # wrapped to (-pi, pi], as wrap_angle
         de = ze - e
         a, b, d = self._inv_scalars[dt.type]
-        q = de * de
+        both = np.empty((2, *de.shape), dt)  # the direct branch, then the folded one
+        q = np.multiply(de, de, both[0])
         q *= a * -0.5
         if b != 0:
             q -= b * de * da
@@ -161,15 +172,15 @@ class RangeBearingNoise:
         if b != 0:
             t -= b * da
         t *= ze * -2.0
-        if t.max() <= -40.0:
-            q -= q.max(axis=-1, keepdims=True)
+        if np.maximum.reduce(t, axis=None) <= -40.0:
+            q -= np.maximum.reduce(q, axis=-1, keepdims=True)
             return np.exp(q, out=q)
-        q2 = q + t
-        top = np.maximum(q.max(axis=-1, keepdims=True), q2.max(axis=-1, keepdims=True))
-        q -= top
-        q2 -= top
-        out = np.exp(q, out=q)
-        out += np.exp(q2, out=q2)
+        np.add(q, t, both[1])  # side by side: one call shifts both branches, one exponentiates both
+        top = np.maximum.reduce(both, axis=(0, -1))[..., None]  # the larger branch's peak, per row (max is exact)
+        both -= top
+        np.exp(both, out=both)
+        out = both[0]
+        out += both[1]
         return out
 
     def _quadratic(self, de: NDArray, da: NDArray) -> NDArray:

@@ -19,12 +19,27 @@ def effective_sample_size(weights: NDArray) -> NDArray:
     return 1.0 / np.einsum("...p,...p->...", weights, weights, dtype=np.float64)
 
 
+_RAMPS: dict[int, NDArray[np.float64]] = {}
+
+
+def _ramp(p: int) -> NDArray[np.float64]:
+    """``0, 1, ..., p - 1`` as float64, kept (the same numbers ``np.arange(p)`` turns into when added to floats)."""
+    r = _RAMPS.get(p)
+    if r is None:
+        r = _RAMPS[p] = np.arange(p, dtype=np.float64)
+        r.flags.writeable = False
+    return r
+
+
 def _search(weights: NDArray, positions: NDArray) -> NDArray[np.intp]:
     """Row-wise inverse CDF: for each row, the particle index of each position in [0, 1)."""
     m, p = weights.shape
-    cdf = np.cumsum(weights, axis=1, dtype=np.float64)
+    # np.cumsum(weights, axis=1, dtype=np.float64), the same sequential float64 sums: casting first is cheaper
+    cdf = np.add.accumulate(weights.astype(np.float64), axis=1)
     cdf /= cdf[:, -1:]
     cdf[:, -1] = 1.0
+    if m == 1:  # one row: its offset is 0, and adding 0.0 changes no value a search compares
+        return np.minimum(np.searchsorted(cdf[0], positions[0], side="right"), p - 1)[None]
     # One flat search for all rows: row r's CDF lives in [r, r + 1].
     offset = np.arange(m, dtype=np.float64)[:, None]
     idx = np.searchsorted((cdf + offset).ravel(), (positions + offset).ravel(), side="right")
@@ -35,14 +50,14 @@ def _search(weights: NDArray, positions: NDArray) -> NDArray[np.intp]:
 def systematic(weights: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:
     """Systematic resampling: one uniform offset per row, P evenly spaced positions. (M, P) -> (M, P) indices."""
     m, p = weights.shape
-    positions = (rng.random((m, 1)) + np.arange(p)) / p
+    positions = (rng.random((m, 1)) + _ramp(p)) / p
     return _search(weights, positions)
 
 
 def stratified(weights: NDArray, rng: np.random.Generator) -> NDArray[np.intp]:
     """Stratified resampling: one uniform draw in each of P equal strata per row."""
     m, p = weights.shape
-    positions = (rng.random((m, p)) + np.arange(p)) / p
+    positions = (rng.random((m, p)) + _ramp(p)) / p
     return _search(weights, positions)
 
 
