@@ -194,10 +194,15 @@ class AgentHost:
             mask = np.zeros(len(self.nodes), bool)
             mask[rows] = True
             self.stats["partial_steps"] += 1
-        out = self.core.step(t, self.odom, obs, self.rngs, want_belief=any(want), rows=mask)
+        out = self.core.step(t, self.odom, obs, self.rngs, rows=mask)
         self.stats["batched_steps"] += 1
-        for i, w in zip(rows, want):
-            self.nodes[i].answer(t, out, tick, w)
+        for i in rows:
+            self.nodes[i].answer(t, out, tick)
+        if any(want):  # after every twist is out: the simulator waits for the twists, nobody waits for beliefs
+            belief = self.core.belief(t, self.odom)
+            for i, w in zip(rows, want):
+                if w:
+                    self.nodes[i].publish_belief(t, belief)
 
     # ------------------------------------------------------------------ lockstep
 

@@ -140,23 +140,24 @@ class AgentNode:
         obs = self.neighbors.observations(readings)
         pose = np.array([[odom.x, odom.y, odom.theta]])
         want_belief = self.wants_belief()
-        out = self.core.step(t, pose, obs, self.s.generator, want_belief=want_belief)
-        return self.answer(t, out, tick, want_belief)
+        out = self.core.step(t, pose, obs, self.s.generator)
+        twist = self.answer(t, out, tick)
+        if want_belief:  # after the twist is out: the summary is not on the tick's critical path
+            self.publish_belief(t, self.core.belief(t, pose))
+        return twist
 
     def wants_belief(self) -> bool:
         """Does this step publish the belief (every ``belief_every`` steps, once the robot has a neighbour slot)?
         Asked after the step's readings are folded into slots (a neighbour first seen counts)."""
         return self.s.belief_every > 0 and self.stats["steps"] % self.s.belief_every == 0 and len(self.neighbors.slots) > 0
 
-    def answer(self, t: float, out: AgentOutput, tick: int | None, want_belief: bool) -> Twist:
-        """This robot's part of a core step's output (its row): counters, its twist, its belief."""
+    def answer(self, t: float, out: AgentOutput, tick: int | None) -> Twist:
+        """This robot's part of a core step's output (its row): counters and its twist (its belief, when
+        :meth:`wants_belief` said so, follows with :meth:`publish_belief` once every twist of the step is out)."""
         r = self.row
         self.stats["steps"] += 1
         self._count_stop_and_go(int(out.active[r]) > 0)
-        twist = self._publish_twist(t, float(out.u[r]), float(out.omega[r]), tick)
-        if want_belief and out.belief is not None:
-            self._publish_belief(t, out.belief)
-        return twist
+        return self._publish_twist(t, float(out.u[r]), float(out.omega[r]), tick)
 
     def _count_stop_and_go(self, active: bool) -> None:
         """Stop-and-go as it happens: a robot that had estimates and now has none fresh enough stands
@@ -178,7 +179,8 @@ class AgentNode:
         self._last_twist = twist
         return twist
 
-    def _publish_belief(self, t: float, b: BeliefSummary) -> None:
+    def publish_belief(self, t: float, b: BeliefSummary) -> None:
+        """This robot's row of ``b`` on its ``belief`` key (the valid slots, by neighbour name)."""
         r = self.row
         nbs = [
             NeighborBelief(

@@ -4,7 +4,7 @@ beside one agent process per robot measured in the same run.
 The swarm of ``bench/bus.py``'s real-time figure: robots on a jittered 1 m grid, range-limited graph
 (1.6 m: up to 8 neighbours), Bayesian, 512 particles per neighbour; lockstep through an embedded router
 (``swarm sim``'s topology: ``services.sim.launcher.launch``). For each swarm size, the rate with each
-``--agents-per-process`` K tried (N/2, N/4, N/8: the best is reported) and with K = 1. A measurement starts
+``--agents-per-process`` K tried (N, N/2, N/4: the best is reported) and with K = 1. A measurement starts
 once every agent is up and ``WARMUP`` steps are done, and lasts at most ``--cap`` seconds of wall time (the
 run is stopped there); start-up is not counted. Beside each rate: CPU per step of the launcher (simulator
 and embedded router) and of the agent processes (steadier than the rate on a shared machine), and the
@@ -130,7 +130,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="32 and 64 robots, 10 s per measurement")
     ap.add_argument("--robots", default=None, help="swarm sizes (default 32,64,128)")
-    ap.add_argument("--per-process", default="auto", help="K values to try (default: N/2, N/4 and N/8)")
+    ap.add_argument("--per-process", default="auto", help="K values to try (default: N, N/2 and N/4)")
     ap.add_argument("--cap", type=float, default=None, help="wall seconds per measurement (default 30; --quick 10)")
     ap.add_argument("--no-baseline", action="store_true", help="skip one process per robot")
     ap.add_argument("--realtime", action="store_true", help="missed periods in real time (default sizes 64,128,256)")
@@ -145,7 +145,7 @@ def main() -> None:
     rows = []
     for n in sizes:
         print(f"{n} robots: {neighbours(n)}", flush=True)
-        ks = sorted({max(2, n // 2), max(2, n // 4), max(2, n // 8)}, reverse=True) if args.per_process == "auto" else [int(x) for x in args.per_process.split(",")]
+        ks = sorted({n, max(2, n // 2), max(2, n // 4)}, reverse=True) if args.per_process == "auto" else [int(x) for x in args.per_process.split(",")]
         best = (0.0, 0)
         for k in ks:
             m = lockstep_rate(n, k, cap)

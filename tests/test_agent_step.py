@@ -77,3 +77,23 @@ def test_add_slots_keeps_existing_beliefs(controller: str) -> None:
     assert after.valid.tolist() == [[True, False, False]]
     out = core.step(0.128, odom, Observations(np.array([0]), np.array([2]), np.array([[2.0, -0.5]])), rng, want_belief=True)
     assert out.belief is not None and out.belief.valid.tolist() == [[True, False, True]]
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_belief_after_the_step_is_the_steps_own(controller: str) -> None:
+    """An agent publishes its twist first and asks for the belief after: the same numbers as ``want_belief``."""
+    cfg = AgentConfig(noise=NOISE, controller=controller, particles=128)
+    a, b = (AgentCore(cfg, np.ones((2, 3), bool)) for _ in range(2))
+    ra, rb = np.random.default_rng(5), np.random.default_rng(5)
+    odom = np.array([[0.1, -0.2, 0.3], [1.0, 1.0, -2.0]])
+    for k in range(6):
+        obs = Observations(np.array([0, 1]), np.array([k % 3, (k + 1) % 3]), np.array([[1.0 + 0.1 * k, 0.2], [2.0, -0.4]]))
+        t = 0.064 * k
+        with_belief = a.step(t, odom, obs, ra, want_belief=True)
+        plain = b.step(t, odom, obs, rb)
+        assert plain.belief is None
+        later = b.belief(t, odom)
+        assert with_belief.belief is not None
+        for name in ("mean", "cov", "ess", "valid"):
+            np.testing.assert_array_equal(getattr(later, name), getattr(with_belief.belief, name), err_msg=f"{name} at step {k}")
+        odom = odom + np.array([0.02, 0.01, 0.05])

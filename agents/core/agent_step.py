@@ -168,6 +168,14 @@ class AgentCore:
     def n_slots(self) -> int:
         return int(self.slot_valid.shape[1])
 
+    def belief(self, t: float, odom: NDArray) -> BeliefSummary:
+        """The belief summary of every row as it stands (after the last step) at time ``t`` [s] with odometry
+        ``odom`` (A, 3): what ``step(..., want_belief=True)`` returns, and the same numbers. An agent asks for it
+        after publishing its twist, so the summary's cost is not in the tick's answer."""
+        belief = self.estimator.summary(self.state, np.asarray(odom, dtype=np.float64), t)
+        belief.valid &= self.slot_valid
+        return belief
+
     def _widen(self, extra: int, valid: bool, formation_distance: float = 0.0) -> None:
         """``extra`` more slots for every row, fresh (not yet observed); existing beliefs are kept."""
         a, k = self.slot_valid.shape
@@ -268,10 +276,7 @@ class AgentCore:
         m = self.estimator.moments(self.state, odom, t)
         m.valid &= self.slot_valid
         u, omega = control(self.cfg, m, self.formation_distance)
-        belief = None
-        if want_belief:
-            belief = self.estimator.summary(self.state, odom, t)
-            belief.valid &= self.slot_valid
+        belief = self.belief(t, odom) if want_belief else None
         return AgentOutput(u=u, omega=omega, belief=belief, active=np.add.reduce(m.valid, axis=1))  # m.valid.sum(axis=1)
 
     def _step_rows(
@@ -289,10 +294,7 @@ class AgentCore:
         m.valid &= self.slot_valid
         u, omega = self._control_by_width(m, mask)
         active = np.where(mask, m.valid.sum(axis=1), 0)
-        belief = None
-        if want_belief:
-            belief = self.estimator.summary(self.state, odom, t)
-            belief.valid &= self.slot_valid
+        belief = self.belief(t, odom) if want_belief else None
         return AgentOutput(u=u, omega=omega, belief=belief, active=active)
 
     def _control_by_width(self, m: Moments, mask: NDArray[np.bool_]) -> tuple[NDArray, NDArray]:
