@@ -1,8 +1,8 @@
 """Benchmarks of the Zenoh runtime, each beside a raw Zenoh figure measured in the same run.
 
-1. Raw Zenoh: a 64-byte put -> callback -> put back -> callback round trip between this process (a peer
-   of an embedded router, as the simulator is) and a pong process (a client of it, as the agents are):
-   the topology of ``swarm sim``.
+1. Raw Zenoh: a 64-byte put -> callback -> put back -> callback round trip between this process and
+   a pong process, both peers of an embedded router (the topology of ``swarm sim`` up to 16 agent
+   processes; more are the router's clients: ``services.sim.launcher.agent_mode_for``).
 2. Lockstep steps per second with 4, 16 and 32 agent processes (Bayesian, 512 particles).
 3. Tick published -> twist received latency, p50 and p99 (each agent's whole step included).
 4. Real time: agent processes at the 64 ms period, range-limited graph, and the share of missed
@@ -40,7 +40,7 @@ def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> z
 
 
 def pong(endpoint: str) -> None:
-    with zenoh.open(_conf("client", connect=endpoint)) as s:  # a client of the router, as swarm sim's agents are
+    with zenoh.open(_conf("peer", connect=endpoint)) as s:  # a peer, as swarm sim's agents of a small swarm are
         pub = s.declare_publisher("bench/pong")
         s.declare_subscriber("bench/ping", lambda sample: pub.put(sample.payload))
         s.liveliness().declare_token("bench/alive/pong")

@@ -87,3 +87,19 @@ def test_dump_scenario_is_loadable(tmp_path: Path, capsys: pytest.CaptureFixture
     p.write_text(text)
     scn = load_scenario(p)
     assert scn.runs == 7 and scn.noise.sigma_bearing == 1.0
+
+
+def test_the_shipped_256_robot_scenario_is_one_connected_range_graph() -> None:
+    """deploy/scenarios/grid-256.toml (the README's scale example): loads, 256 robots, every robot 3 to 8 neighbours
+    within 1.6 m, and the graph connected (a swarm that can gather into one group)."""
+    import numpy as np
+
+    scn = load_scenario(Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "grid-256.toml")
+    a = np.asarray(scn.world_config().adjacency, bool)
+    deg = a.sum(axis=1)
+    assert scn.world.robots == 256 and a.shape == (256, 256)
+    assert deg.min() >= 3 and deg.max() <= 8, (deg.min(), deg.max())
+    seen, frontier = {0}, [0]
+    while frontier:
+        frontier = [j for i in frontier for j in np.flatnonzero(a[i]) if j not in seen and not seen.add(j)]
+    assert len(seen) == 256

@@ -108,3 +108,21 @@ def test_a_board_noise_from_the_command_line_replaces_the_files_matrix() -> None
     assert (n.sigma_range, n.sigma_bearing) == pytest.approx((0.2, square.noise.sigma_bearing))
     assert np.asarray(n.covariance)[0, 1] == 0.0 and not scn.noise.measured
     assert square.with_diagonal_noise().noise_model().sigma_range == pytest.approx(square.noise.sigma_range)
+
+
+def test_the_launchers_agents_are_peers_of_a_small_swarm_and_clients_of_a_large_one(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """swarm sim's agents: peers (one hop to the simulator) up to 16 processes, the router's clients beyond (peers'
+    gossip links grow as N^2); an explicit mode stands; a wrong one is refused."""
+    import pytest
+
+    from services.config.scenario import PROFILES
+    from services.sim.launcher import PEER_AGENT_PROCESSES, LaunchSettings, agent_command, agent_mode_for
+
+    s = LaunchSettings(scenario=PROFILES["fig6b"])
+    assert agent_mode_for(s, 4) == "peer" and agent_mode_for(s, PEER_AGENT_PROCESSES) == "peer"
+    assert agent_mode_for(s, PEER_AGENT_PROCESSES + 1) == "client"
+    assert agent_mode_for(LaunchSettings(scenario=PROFILES["fig6b"], agent_mode="client"), 2) == "client"
+    cmd = agent_command(s, ["r0", "r1"], "tcp/127.0.0.1:1", tmp_path / "s.toml", "client")
+    assert cmd[cmd.index("--mode") + 1] == "client" and cmd[cmd.index("--robots") + 1] == "r0,r1"
+    with pytest.raises(ValueError, match="agent mode"):
+        LaunchSettings(scenario=PROFILES["fig6b"], agent_mode="router")

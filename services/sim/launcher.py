@@ -48,9 +48,7 @@ class LaunchSettings:
     swarm: str = "demo"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    # clients of the router: peers would also link to each other (N^2 links through gossip), and past ~100 agent
-    # processes those links' set-up times out and agents never come up; a client has the one link to the router
-    agent_mode: str = "client"
+    agent_mode: str = "auto"  # peer | client | auto: see agent_mode_for
     out: Path = Path("out/sim")
     tick_timeout: float = SimulatorSettings.tick_timeout
     wait_agents: float = SimulatorSettings.wait_agents
@@ -64,6 +62,8 @@ class LaunchSettings:
     agents_per_process: int = 1  # K > 1: one agent host process per K robots (r0..rK-1, rK..r2K-1, ...)
 
     def __post_init__(self) -> None:
+        if self.agent_mode not in ("auto", "peer", "client"):
+            raise ValueError(f"agent mode must be auto, peer or client, not {self.agent_mode!r}")
         if int(self.agents_per_process) < 1:
             raise ValueError(f"agents per process must be >= 1, not {self.agents_per_process}")
 
@@ -100,7 +100,20 @@ class LaunchResult(SimResult):
         return super().faults() + (["the recording failed"] if self.recording_failed else [])
 
 
-def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scenario_file: Path) -> list[str]:
+PEER_AGENT_PROCESSES = 16  # up to this many agent processes are peers of the simulator; more are the router's clients
+
+
+def agent_mode_for(s: LaunchSettings, processes: int) -> str:
+    """The agents' Zenoh mode: ``s.agent_mode``, or for "auto" peers up to :data:`PEER_AGENT_PROCESSES` processes and
+    clients beyond. Peers link to the simulator directly (one hop less than through the router: lockstep 8-15 %
+    faster with agent hosts, bench/agent_host.py's swarm) but also to each other through gossip, N^2 links whose
+    set-up timed out past ~100 processes (agents never came up); a client keeps its one link to the router."""
+    if s.agent_mode != "auto":
+        return s.agent_mode
+    return "peer" if processes <= PEER_AGENT_PROCESSES else "client"
+
+
+def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scenario_file: Path, mode: str = "peer") -> list[str]:
     """One agent process: ``--robot R`` for one robot (as deployed on a robot), ``--robots R0,R1,...`` for a host."""
     robots = [robot] if isinstance(robot, str) else list(robot)
     who = ["--robot", robots[0]] if len(robots) == 1 else ["--robots", ",".join(robots)]
@@ -111,7 +124,7 @@ def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scen
         "--controller", s.controller,
         "--clock", s.clock,
         "--swarm", s.swarm,
-        "--mode", s.agent_mode,
+        "--mode", mode,
         "--connect", endpoint,
         "--log-level", s.log_level,
         "--status-every", str(s.status_every),
@@ -264,7 +277,8 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
 
             stack.enter_context(open_viewer(sess, s.swarm, s.view))
         groups = agent_groups(s.scenario.robot_names(), s.agents_per_process)
-        commands = {name: agent_command(s, robots, endpoint, scenario_file) for name, robots in groups.items()}
+        mode = agent_mode_for(s, len(groups))
+        commands = {name: agent_command(s, robots, endpoint, scenario_file, mode) for name, robots in groups.items()}
         agents = stack.enter_context(AgentProcesses(commands, agent_output))
         if on_agents is not None:
             on_agents(agents.procs)
