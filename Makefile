@@ -45,6 +45,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/reproduction.py
 	$(BIN)/python bench/sweep.py
 	$(BIN)/python bench/bus.py
+	$(BIN)/python bench/simulator.py
+	$(BIN)/python bench/agent_host.py
+	$(BIN)/python bench/agent_host.py --realtime
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/real.py
 
