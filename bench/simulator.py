@@ -34,7 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bus import realtime_scenario  # noqa: E402  (the swarm of the agent-host and real-time figures)
 
 from schemas.codec import CODECS  # noqa: E402
-from schemas.messages import Odometry, Pose, RangeBearing, Reading  # noqa: E402
 from services.config.runtime import free_tcp_port  # noqa: E402
 from services.config.zenoh_config import ZenohOptions, make_config  # noqa: E402
 from services.sim.simulator import Simulator, SimulatorSettings  # noqa: E402
@@ -51,24 +50,6 @@ with zenoh.open(make_config(ZenohOptions(mode="client", connect=(sys.argv[1],)))
     sys.stdin.read()  # until the parent closes it
 print(got[0], flush=True)
 """.replace("{swarm}", SWARM)
-
-
-def messages(sim: Simulator, obs, tick: int) -> list:
-    """The tick's messages as :meth:`Simulator._publish_state` builds them (validated on construction)."""
-    w, names, t, out = sim.world, sim.names, sim.world.t, []
-    for i, name in enumerate(names):
-        x, y, th = (float(v) for v in w.pose[0, i])
-        readings = [
-            Reading(neighbor=names[int(w.slot_neighbor[i, obs.slot[m]])], t=t, range=float(obs.z[m, 0]), bearing=float(obs.z[m, 1]))
-            for m in np.flatnonzero(obs.agent == i)
-        ]
-        out.append(Odometry(robot=name, t=t, seq=tick, u=0.0, omega=0.0, x=x, y=y, theta=th, tick=tick))
-        out.append(RangeBearing(robot=name, t=t, seq=tick, readings=readings, tick=tick))
-        out.append(Pose(robot=name, t=t, seq=tick, x=x, y=y, theta=th))
-    return out
-
-
-KIND = {Odometry: "odom", RangeBearing: "obs", Pose: "pose"}
 
 
 def measure(n: int, ticks: int) -> dict[str, list[float]]:
@@ -88,9 +69,9 @@ def measure(n: int, ticks: int) -> dict[str, list[float]]:
                         c0 = time.perf_counter()
                         obs = sim.world.sense(sim.rng)
                         c1 = time.perf_counter()
-                        msgs = messages(sim, obs, k)
+                        msgs = sim.state_messages(obs, k)  # the simulator's own (their seqs run ahead: no receiver checks here)
                         c2 = time.perf_counter()
-                        payloads = [CODECS[KIND[type(m)]].encode(m) for m in msgs]
+                        payloads = [CODECS[kind].encode(m) for _, kind, m in msgs]
                         c3 = time.perf_counter()
                         p0 = time.process_time()
                         sim._publish_state(obs, k)
@@ -129,8 +110,11 @@ def main() -> None:
         print(f"  _publish_state (build + encode + {puts} puts) {med['publish']:.2f} ms wall, {med['publish_cpu']:.2f} ms CPU "
               f"-> puts alone ~{med['publish_cpu'] - med['build'] - med['encode']:.2f} ms CPU = "
               f"{1e3 * (med['publish_cpu'] - med['build'] - med['encode']) / puts:.1f} us per put")  # fmt: skip
+        puts_cpu = med["publish_cpu"] - med["build"] - med["encode"]
+        batch = med["build"] + med["encode"] + med["one_put_cpu"]  # a batch message is still built and encoded
         print(f"  the same bytes as one put per tick: {med['one_put']:.3f} ms wall, {med['one_put_cpu']:.3f} ms CPU "
-              f"({med['publish'] / max(med['one_put'], 1e-9):.0f}x less wall than the per-robot puts)", flush=True)
+              f"({puts_cpu / max(med['one_put_cpu'], 1e-9):.0f}x less CPU than the {puts} puts); with building and encoding, "
+              f"a batched tick ~{batch:.2f} ms CPU against {med['publish_cpu']:.2f} ms ({med['publish_cpu'] / max(batch, 1e-9):.1f}x)", flush=True)
 
 
 if __name__ == "__main__":

@@ -51,3 +51,21 @@ def test_square_offsets_have_the_diagonal() -> None:
     d = np.linalg.norm(off[:, None] - off[None], axis=-1)
     np.testing.assert_allclose(d.max(), 0.6)
     np.testing.assert_allclose(np.sort(d[0])[1:], [0.6 / np.sqrt(2), 0.6 / np.sqrt(2), 0.6])
+
+
+def test_rendezvous_ignores_a_stale_joint_pair() -> None:
+    """``Moments.px_sin_a`` is used only while it holds exactly ``px`` and ``sin_a``: re-sliced moments that kept
+    the old pair are summed from their own arrays."""
+    from agents.core.belief import Moments
+
+    r = np.random.default_rng(0).normal(size=(4, 3, 5))
+    valid = np.ones((3, 5), bool)
+    valid[0, 1] = False
+    joint = Moments(px=r[0], py=r[3], cos_a=r[2], sin_a=r[1], valid=valid, px_sin_a=r[0:2])
+    plain = Moments(px=r[0], py=r[3], cos_a=r[2], sin_a=r[1], valid=valid)
+    for a, b in zip(rendezvous(joint, Gains()), rendezvous(plain, Gains())):
+        np.testing.assert_array_equal(a, b)
+    sliced = Moments(px=r[0][:, :3], py=r[3][:, :3], cos_a=r[2][:, :3], sin_a=r[1][:, :3], valid=valid[:, :3], px_sin_a=r[0:2])
+    u, w = rendezvous(sliced, Gains())
+    np.testing.assert_allclose(u, Gains().k_u * np.where(valid[:, :3], r[0][:, :3], 0).sum(-1))
+    np.testing.assert_allclose(w, Gains().k_omega * np.where(valid[:, :3], r[1][:, :3], 0).sum(-1))

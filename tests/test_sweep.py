@@ -90,6 +90,16 @@ def test_local_cluster_cells_equal_swarm_experiment(tmp_path: Path, experiments:
     text = capsys.readouterr().out
     assert "Dask LocalCluster (127.0.0.1), 2 workers" in text and "computed 4 cell(s)" in text
     assert_cells_equal_experiments(out, experiments)
+    # the printed table's digits are the curve's at 10 s (6 decimals) rounded once, not summary.csv's 4 rounded again
+    table = text.split("mean RMSE [m] per cell\n", 1)[1].splitlines()
+    assert table[0].split()[:4] == ["agent.walk_sigma", "world.obs_rate", "controller", "10"]
+    k = int(round(10 / 0.064))
+    for line in table[1:]:
+        if not line or line.startswith("wrote"):
+            break
+        w, r, controller, v10 = line.split()[:4]
+        curve = [x for x in rows(experiments[(w, r)] / "rmse.csv")[1:] if x[1] == controller]
+        assert v10 == f"{float(curve[k][2]):.3f}", line
     png = out / "heatmap-10s.png"  # 10 s runs: the heat map at the end of the run (30 and 60 s need runs that long)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

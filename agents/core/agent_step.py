@@ -170,7 +170,7 @@ class AgentCore:
 
     def belief(self, t: float, odom: NDArray) -> BeliefSummary:
         """The belief summary of every row as it stands (after the last step) at time ``t`` [s] with odometry
-        ``odom`` (A, 3): what ``step(..., want_belief=True)`` returns, and the same numbers. An agent asks for it
+        poses ``odom`` (A, 3) [m, m, rad]: what ``step(..., want_belief=True)`` returns, and the same numbers. An agent asks for it
         after publishing its twist, so the summary's cost is not in the tick's answer."""
         belief = self.estimator.summary(self.state, np.asarray(odom, dtype=np.float64), t)
         belief.valid &= self.slot_valid

@@ -67,8 +67,9 @@ def rotate_pairs_to_local(v: NDArray, c: NDArray, s: NDArray, x_out: NDArray, y_
 
 
 def odom_to_relative_stacked(q: NDArray, odom: NDArray) -> tuple[NDArray, NDArray]:
-    """:func:`odom_to_relative` of points stacked ``q = [qx, qy]`` (2, M, P) with odom (M, 3): the same numbers in
-    fewer numpy calls (both coordinates shifted, then scaled by cos and by sin, in one call each)."""
+    """:func:`odom_to_relative` of odometry-frame points stacked ``q = [qx, qy]`` (2, M, P) [m] with odometry poses
+    ``odom`` (M, 3) [m, m, rad]: robot-frame (px, py), each (M, P) [m], the same numbers in fewer numpy calls (both
+    coordinates shifted, then scaled by cos and by sin, in one call each)."""
     d = q - odom[:, :2].T[:, :, None]
     c = np.cos(odom[:, 2])[:, None]
     s = np.sin(odom[:, 2])[:, None]

@@ -512,21 +512,24 @@ def plot_heatmaps(sweep: Sweep, cells: list[tuple[Cell, list[list[str]], list[li
 
 
 def format_table(out: Path, sweep: Sweep) -> str:
-    """The sweep's summary.csv as a table: per cell and controller, mean RMSE at 10/20/30/60 s (those
-    within the run) and the time the mean curve drops below 0.2 m."""
-    rows = _read_csv(out / "summary.csv")
-    head, body = rows[0], rows[1:]
-    times = [t for t in SUMMARY_TIMES if any(r[head.index(f"rmse_{t:g}s")] != "nan" for r in body)]
-    it = head.index("t_mean_below_0.2m")
+    """Per cell and controller: mean RMSE [m] at 10/20/30/60 s (those within the run) and the time [s] the mean
+    curve drops below 0.2 m. The RMSE digits come from the cell's rmse.csv curve (6 decimals) at the summary's
+    step: rounding summary.csv's 4 decimals to 3 again would round twice (0.20554 -> 0.2055 -> 0.205)."""
+    cells = cell_rows(out, sweep)
+    head = cells[0][2][0]
+    times = [t for t in SUMMARY_TIMES if any(r[head.index(f"rmse_{t:g}s")] != "nan" for _, _, rows in cells for r in rows[1:])]
+    it, ic = head.index("t_mean_below_0.2m"), head.index("controller")
 
     def when(text: str) -> str:
         v = float(text)
         return "never" if not math.isfinite(v) else f"{v:.1f} s"
 
     table = [[*sweep.keys, "controller", *[f"{t:g} s" for t in times], "t(mean<0.2m)"]]
-    for r in body:
-        rmse = [f"{float(r[head.index(f'rmse_{t:g}s')]):.3f}" for t in times]
-        table.append([*r[: len(sweep.keys)], r[head.index("controller")], *rmse, when(r[it])])
+    for cell, rmse_rows, summary in cells:
+        dt = cell.scenario.world.dt
+        for r in summary[1:]:
+            rmse = [f"{_mean_at(rmse_rows, r[ic], int(round(t / dt))):.3f}" for t in times]
+            table.append([*cell.texts, r[ic], *rmse, when(r[it])])
     n = len(sweep.keys) + 1
     width = [max(len(r[j]) for r in table) for j in range(len(table[0]))]
     lines = ["  ".join(v.rjust(width[j]) if j >= n else v.ljust(width[j]) for j, v in enumerate(r)).rstrip() for r in table]

@@ -106,14 +106,14 @@ PEER_AGENT_PROCESSES = 16  # up to this many agent processes are peers of the si
 def agent_mode_for(s: LaunchSettings, processes: int) -> str:
     """The agents' Zenoh mode: ``s.agent_mode``, or for "auto" peers up to :data:`PEER_AGENT_PROCESSES` processes and
     clients beyond. Peers link to the simulator directly (one hop less than through the router: lockstep 8-15 %
-    faster with agent hosts, bench/agent_host.py's swarm) but also to each other through gossip, N^2 links whose
+    faster with agent hosts on bench/agent_host.py's swarm, an A/B of the two modes interleaved, 2 rounds) but also to each other through gossip, N^2 links whose
     set-up timed out past ~100 processes (agents never came up); a client keeps its one link to the router."""
     if s.agent_mode != "auto":
         return s.agent_mode
     return "peer" if processes <= PEER_AGENT_PROCESSES else "client"
 
 
-def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scenario_file: Path, mode: str = "peer") -> list[str]:
+def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str | tuple[str, ...], scenario_file: Path, mode: str = "peer") -> list[str]:
     """One agent process: ``--robot R`` for one robot (as deployed on a robot), ``--robots R0,R1,...`` for a host."""
     robots = [robot] if isinstance(robot, str) else list(robot)
     who = ["--robot", robots[0]] if len(robots) == 1 else ["--robots", ",".join(robots)]
@@ -125,7 +125,7 @@ def agent_command(s: LaunchSettings, robot: str | list[str], endpoint: str, scen
         "--clock", s.clock,
         "--swarm", s.swarm,
         "--mode", mode,
-        "--connect", endpoint,
+        *(a for e in ((endpoint,) if isinstance(endpoint, str) else endpoint) for a in ("--connect", e)),  # every router given
         "--log-level", s.log_level,
         "--status-every", str(s.status_every),
         "--orphan-timeout", str(s.orphan_timeout),
@@ -278,7 +278,8 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
             stack.enter_context(open_viewer(sess, s.swarm, s.view))
         groups = agent_groups(s.scenario.robot_names(), s.agents_per_process)
         mode = agent_mode_for(s, len(groups))
-        commands = {name: agent_command(s, robots, endpoint, scenario_file, mode) for name, robots in groups.items()}
+        routers = tuple(s.connect) if s.connect else (endpoint,)
+        commands = {name: agent_command(s, robots, routers, scenario_file, mode) for name, robots in groups.items()}
         agents = stack.enter_context(AgentProcesses(commands, agent_output))
         if on_agents is not None:
             on_agents(agents.procs)

@@ -168,35 +168,39 @@ class Simulator:
         self.seq[key] = v + 1
         return v
 
-    def _publish_state(self, obs, tick: int | None) -> None:
-        """Every robot's odometry, readings (``tick``: the lockstep step they belong to) and pose at this instant."""
+    def state_messages(self, obs, tick: int | None) -> list[tuple[int, str, Odometry | RangeBearing | Pose]]:
+        """This instant's messages, in publishing order: per robot (index i, kind, message) its ``odom``, its ``obs``
+        (with sensing on; ``tick``: the lockstep step they belong to) and its ``pose``. Each takes its key's next seq.
+        obs: the world's readings of this instant (:meth:`World.sense`)."""
         w = self.world
         t = w.t
         pose = w.pose[0]
+        out: list[tuple[int, str, Odometry | RangeBearing | Pose]] = []
         for i, name in enumerate(self.names):
             x, y, th = (float(v) for v in pose[i])
-            mine = np.flatnonzero(obs.agent == i)
-            readings = [
-                Reading(
-                    neighbor=self.names[int(w.slot_neighbor[i, obs.slot[m]])],
-                    t=t,
-                    range=float(obs.z[m, 0]),
-                    bearing=float(obs.z[m, 1]),
-                )
-                for m in mine
-            ]
-            k_odom, k_obs, _ = self._pub[name]
             u, om = self.applied[i]
-            odom = Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)
-            k_odom.put(CODECS["odom"].encode(odom))
+            out.append((i, "odom", Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)))
             if self.s.sensing:
-                k_obs.put(CODECS["obs"].encode(RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
-            self._publish_pose(i, name)
+                readings = [
+                    Reading(neighbor=self.names[int(w.slot_neighbor[i, obs.slot[m]])], t=t, range=float(obs.z[m, 0]), bearing=float(obs.z[m, 1]))
+                    for m in np.flatnonzero(obs.agent == i)
+                ]
+                out.append((i, "obs", RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
+            out.append((i, "pose", self._pose_message(i, name)))
+        return out
+
+    def _publish_state(self, obs, tick: int | None) -> None:
+        """Every robot's odometry, readings (``tick``: the lockstep step they belong to) and pose at this instant."""
+        slot = {"odom": 0, "obs": 1, "pose": 2}
+        for i, kind, msg in self.state_messages(obs, tick):
+            self._pub[self.names[i]][slot[kind]].put(CODECS[kind].encode(msg))
+
+    def _pose_message(self, i: int, name: str) -> Pose:
+        x, y, th = (float(v) for v in self.world.pose[0, i])
+        return Pose(robot=name, t=self.world.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")
 
     def _publish_pose(self, i: int, name: str) -> None:
-        x, y, th = (float(v) for v in self.world.pose[0, i])
-        pose = Pose(robot=name, t=self.world.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")
-        self._pub[name][2].put(CODECS["pose"].encode(pose))
+        self._pub[name][2].put(CODECS["pose"].encode(self._pose_message(i, name)))
 
     def _publish_poses(self) -> None:
         for i, name in enumerate(self.names):
