@@ -15,7 +15,8 @@ from agents.core import particle_belief as pb
 from agents.core.agent_step import AgentConfig, AgentCore
 from agents.core.belief import Moments, Observations
 from agents.core.control_laws import Gains, rendezvous
-from agents.core.range_bearing import RangeBearingNoise, _mod_two_pi
+from agents.core.geometry import mod_two_pi
+from agents.core.range_bearing import RangeBearingNoise
 from agents.core.resampling import systematic
 
 
@@ -90,7 +91,7 @@ def test_angle_remainder_is_numpys(dtype: type) -> None:
     two_pi = dtype(2.0 * np.pi)
     special = [0.0, -0.0, two_pi, -two_pi, 2 * two_pi, -2 * two_pi, np.nextafter(two_pi, 0), -np.nextafter(two_pi, 0), 1e-45, -1e-45, 1e30, -1e30]
     x = np.concatenate([rng.uniform(-20, 20, 200_000), rng.uniform(-7, 7, 200_000), special]).astype(dtype)
-    np.testing.assert_array_equal(_mod_two_pi(x).view(np.uint8), np.mod(x, 2.0 * np.pi).view(np.uint8))
+    np.testing.assert_array_equal(mod_two_pi(x).view(np.uint8), np.mod(x, 2.0 * np.pi).view(np.uint8))
 
 
 def test_box_muller_is_the_plain_transform() -> None:

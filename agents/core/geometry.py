@@ -14,6 +14,16 @@ from numpy.typing import ArrayLike, NDArray
 TWO_PI = 2.0 * np.pi
 
 
+def mod_two_pi(x: NDArray[np.floating]) -> NDArray[np.floating]:
+    """``np.mod(x, 2 pi)`` of a float array, the same numbers, about twice as fast: numpy's float remainder is C
+    ``fmod`` plus a correction, element by element in scalar code; here ``fmod`` and the correction are separate
+    passes, the correction vectorised (add the divisor where the remainder is negative; -0 becomes +0)."""
+    two_pi = x.dtype.type(TWO_PI)
+    m = np.fmod(x, two_pi)
+    m += two_pi * (m < 0)
+    return m
+
+
 def wrap_angle(a: ArrayLike) -> NDArray[np.floating]:
     """Wrap angles [rad] to (-pi, pi], elementwise; keeps the input's float dtype.
 
@@ -22,8 +32,7 @@ def wrap_angle(a: ArrayLike) -> NDArray[np.floating]:
     a = np.asarray(a)
     if not np.issubdtype(a.dtype, np.floating):
         a = a.astype(np.float64)
-    w = np.pi - np.mod(np.pi - a, TWO_PI)
-    return w
+    return np.pi - mod_two_pi(np.pi - a)
 
 
 def rotate_to_local(x: NDArray, y: NDArray, c: NDArray, s: NDArray) -> tuple[NDArray, NDArray]:

@@ -35,16 +35,6 @@ def relative_position(pose_i: NDArray, pose_j: NDArray) -> tuple[NDArray, NDArra
     return to_local(pose_j[..., 0] - pose_i[..., 0], pose_j[..., 1] - pose_i[..., 1], pose_i[..., 2])
 
 
-def _mod_two_pi(x: NDArray) -> NDArray:
-    """``np.mod(x, 2 pi)`` of a float array, the same numbers, about twice as fast: numpy's float remainder is C
-    ``fmod`` plus a correction, element by element in scalar code; here ``fmod`` and the correction are separate
-    passes, the correction vectorised (add the divisor where the remainder is negative; -0 becomes +0)."""
-    two_pi = x.dtype.type(2.0 * np.pi)
-    m = np.fmod(x, two_pi)
-    m += two_pi * (m < 0)
-    return m
-
-
 def check_finite_observation(z: NDArray, what: str = "observation") -> None:
     """Reject NaN/inf or negative ranges at the core's boundary with a clear error.
 
@@ -159,7 +149,7 @@ class RangeBearingNoise:
         dt = e.dtype
         ze = z[..., 0].astype(dt)
         da = z[..., 1].astype(dt) - alpha
-        da = np.pi - _mod_two_pi(np.pi - da)  # wrapped to (-pi, pi], as wrap_angle
+        da = wrap_angle(da)
         de = ze - e
         a, b, d = self._inv_scalars[dt.type]
         both = np.empty((2, *de.shape), dt)  # the direct branch, then the folded one
