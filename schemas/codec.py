@@ -16,6 +16,7 @@ from typing import Generic, TypeVar
 
 import msgspec
 
+from .keys import Keys
 from .messages import MESSAGE_TYPES
 
 T = TypeVar("T", bound=msgspec.Struct)
@@ -87,6 +88,21 @@ class Codec(Generic[T]):
 
 
 CODECS: dict[str, Codec] = {kind: Codec(t) for kind, t in MESSAGE_TYPES.items()}
+
+
+def decode_data(keys: Keys, key: str, payload: bytes, rejections: Rejections) -> tuple[str, msgspec.Struct] | None:
+    """A swarm data sample as (kind, validated message), for a subscriber of a whole swarm (recorder, Foxglove
+    bridge). None for a liveliness token (not data), and None after counting it in ``rejections`` for a key outside
+    the swarm's (``unknown-key``) or a payload its kind's codec refuses (see :meth:`Codec.decode`)."""
+    try:
+        robot, kind = keys.parse(key)
+    except ValueError:
+        rejections.add(key, "unknown-key", "not a swarm data key")
+        return None
+    if kind not in CODECS:
+        return None  # liveliness tokens
+    msg = CODECS[kind].decode(payload, key, rejections, robot=robot)
+    return None if msg is None else (kind, msg)
 
 
 def encode(msg: msgspec.Struct) -> bytes:

@@ -23,7 +23,7 @@ import msgspec
 import zenoh
 from mcap.writer import CompressionType, IndexType, Writer
 
-from schemas.codec import CODECS, Rejections
+from schemas.codec import Rejections, decode_data
 from schemas.keys import Keys
 from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
 from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, to_ns
@@ -190,16 +190,10 @@ class Recorder:
         self._write(sink, *item)
 
     def _write(self, sink: McapSink, key: str, payload: bytes, log_time: int) -> None:
-        try:
-            robot, kind = self.keys.parse(key)
-        except ValueError:
-            self.rejections.add(key, "unknown-key", "not a swarm data key")
+        data = decode_data(self.keys, key, payload, self.rejections)
+        if data is None:
             return
-        if kind not in CODECS:
-            return
-        msg = CODECS[kind].decode(payload, key, self.rejections, robot=robot)
-        if msg is None:
-            return
+        kind, msg = data
         if msg.seq >= 1 << 32 or not 0 <= msg.t < 1.8e10:
             # valid on the bus, but MCAP stores sequence as uint32 and times as uint64 nanoseconds
             self.rejections.add(key, "unrecordable", f"seq {msg.seq} or t {msg.t} outside MCAP's ranges")

@@ -39,7 +39,7 @@ import msgspec
 import numpy as np
 
 from agents.core.geometry import local_rotation, relative_to_odom
-from schemas.codec import CODECS, Rejections
+from schemas.codec import Rejections, decode_data
 from schemas.keys import Keys
 from schemas.messages import Belief, NeighborBelief, Pose
 from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
@@ -272,16 +272,10 @@ class FoxgloveBridge:
                 return
 
     def _handle(self, key: str, payload: bytes, log_time: int) -> None:
-        try:
-            robot, kind = self.keys.parse(key)
-        except ValueError:
-            self.rejections.add(key, "unknown-key", "not a swarm data key")
+        data = decode_data(self.keys, key, payload, self.rejections)
+        if data is None:
             return
-        if kind not in CODECS:
-            return  # liveliness tokens
-        msg = CODECS[kind].decode(payload, key, self.rejections, robot=robot)
-        if msg is None:
-            return
+        kind, msg = data
         self._raw_channel(key, kind).log(_json.encode(msg), log_time=log_time)
         self.counts[kind] += 1
         if kind == "pose":
