@@ -162,6 +162,18 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE.toml", help="scenario file instead of a profile (see swarm experiment --dump-scenario)")
 
 
+def add_run_arguments(p: argparse.ArgumentParser, per_cell: bool = False) -> None:
+    """The overrides :func:`scenario_from_args` applies: --controller, --runs, --seed, --duration, --particles,
+    --walk-sigma (``per_cell``: worded for a sweep, where they hold in every grid cell)."""
+    cell = " and cell" if per_cell else ""
+    p.add_argument("--controller", type=controllers, help="comma-separated, e.g. basic,motion,bayesian,ukf (default: the scenario's)")
+    p.add_argument("--runs", type=positive_int, help=f"runs per controller{cell} (default: the scenario's, 1000)")
+    p.add_argument("--seed", type=int, help="master seed" + (", the same in every cell" if per_cell else "") + " (default: the scenario's, 0)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds per run (default 60)")
+    p.add_argument("--particles", type=positive_int, help="particles per neighbour for bayesian (default 512)")
+    p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
+
+
 def revalidated(scn: Scenario, changes: dict[str, object]) -> Scenario:
     """Apply command-line overrides, then decode again so they obey the same constraints as a file."""
     if not changes:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from services.config.scenario import PROFILES, encode_scenario
 
-from .common import CLIError, controllers, noise_text, nonneg_float, positive_float, positive_int, resolve_scenario
+from .common import CLIError, noise_text, positive_int, resolve_scenario
 from .sweep import open_executor, scheduler_address
 
 NAME = "experiment"
@@ -23,15 +23,10 @@ DESCRIPTION = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.offline.experiment import DEFAULT_BLOCK_RUNS
 
-    from .common import add_scenario_arguments
+    from .common import add_run_arguments, add_scenario_arguments
 
     add_scenario_arguments(p)
-    p.add_argument("--runs", type=positive_int, help="runs per controller (default: the scenario's, 1000)")
-    p.add_argument("--seed", type=int, help="master seed (default: the scenario's, 0)")
-    p.add_argument("--duration", type=positive_float, help="simulated seconds per run (default 60)")
-    p.add_argument("--controller", type=controllers, help="comma-separated, e.g. basic,motion,bayesian,ukf")
-    p.add_argument("--particles", type=positive_int, help="particles per neighbour for bayesian (default 512)")
-    p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
+    add_run_arguments(p)
     p.add_argument("--out", metavar="DIR", help="output folder (default out/<scenario name>)")
     p.add_argument("--trajectories", action="store_true", help="also plot run 0's paths (like Fig. 3)")
     where = p.add_mutually_exclusive_group()

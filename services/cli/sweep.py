@@ -9,7 +9,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from .common import CLIError, controllers, nonneg_float, positive_float, positive_int, resolve_scenario
+from .common import CLIError, positive_int, resolve_scenario
 
 NAME = "sweep"
 HELP = "the Monte Carlo experiment over a grid of scenario values (a parameter sweep), on Dask distributed"
@@ -70,17 +70,12 @@ def open_executor(scheduler: str | None, workers: int | None, dask: bool) -> Ite
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.offline.experiment import DEFAULT_BLOCK_RUNS
 
-    from .common import add_scenario_arguments
+    from .common import add_run_arguments, add_scenario_arguments
 
     add_scenario_arguments(p)
     p.add_argument("--grid", type=grid_item, action="append", required=True, metavar="KEY=V1,V2,...",
                    help="a scenario key by its dotted TOML path and its values (repeat for more keys; the first two are the heat maps' axes)")  # fmt: skip
-    p.add_argument("--controller", type=controllers, help="comma-separated, e.g. basic,motion,bayesian,ukf (default: the scenario's)")
-    p.add_argument("--runs", type=positive_int, help="runs per cell and controller (default: the scenario's, 1000)")
-    p.add_argument("--seed", type=int, help="master seed, the same in every cell (default: the scenario's, 0)")
-    p.add_argument("--duration", type=positive_float, help="simulated seconds per run (default 60)")
-    p.add_argument("--particles", type=positive_int, help="particles per neighbour for bayesian (default 512)")
-    p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
+    add_run_arguments(p, per_cell=True)
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=positive_int, help="worker processes of the local Dask cluster (default: one per core)")
     where.add_argument("--scheduler", type=scheduler_address, metavar="tcp://HOST:PORT",
