@@ -3,7 +3,7 @@ beside one agent process per robot measured in the same run.
 
 The swarm of ``bench/bus.py``'s real-time figure: robots on a jittered 1 m grid, range-limited graph
 (1.6 m: up to 8 neighbours), Bayesian, 512 particles per neighbour; lockstep through an embedded router
-(``swarm sim``'s topology: ``services.sim.launcher.launch``). For each swarm size, the rate with each
+(``swarm sim``'s topology: ``services.launch.sim.launch``). For each swarm size, the rate with each
 ``--agents-per-process`` K tried (N, N/2, N/4: the best is reported) and with K = 1. A measurement starts
 once every agent is up and ``WARMUP`` steps are done, and lasts at most ``--cap`` seconds of wall time (the
 run is stopped there); start-up is not counted. Beside each rate: CPU per step of the launcher (simulator
@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bus import realtime, realtime_scenario  # noqa: E402  (the same swarm as bus.py's real-time figure)
 
 from agents.core.kinematics import DEFAULT_DT  # noqa: E402
-from services.sim.launcher import LaunchSettings, launch  # noqa: E402
+from services.launch.sim import LaunchSettings, launch  # noqa: E402
 
 WARMUP = 20  # steps before the measurement starts
 TARGETS = {32: 200.0, 64: 100.0}  # [steps/s]

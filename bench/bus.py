@@ -2,7 +2,7 @@
 
 1. Raw Zenoh: a 64-byte put -> callback -> put back -> callback round trip between this process and
    a pong process, both peers of an embedded router (the topology of ``swarm sim`` up to 16 agent
-   processes; more are the router's clients: ``services.sim.launcher.agent_mode_for``).
+   processes; more are the router's clients: ``services.launch.sim.agent_mode_for``).
 2. Lockstep steps per second with 4, 16 and 32 agent processes (Bayesian, 512 particles).
 3. Tick published -> twist received latency, p50 and p99 (each agent's whole step included).
 4. Real time: agent processes at the 64 ms period, range-limited graph, and the share of missed
@@ -32,7 +32,7 @@ from agents.core.kinematics import DEFAULT_DT
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, Scenario, WorldSection
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.sim.launcher import LaunchSettings, launch
+from services.launch.sim import LaunchSettings, launch
 
 
 def _conf(mode: str, connect: str | None = None, listen: str | None = None) -> zenoh.Config:

@@ -15,7 +15,7 @@ would not).
    the pose's size from the device session -> callback on the bench session.
 2. Tracking steps per second the tracker sustains with 4 and 32 robots per step: prebuilt steps
    streamed as fast as the socket takes them; poses delivered to the subscriber per second of wall time.
-   Baseline: ``NmeaParser.feed`` + ``PoseMapper.map`` alone on the same bytes (no socket, no Zenoh).
+   Baseline: ``NmeaParser.feed`` + ``SwisTrackMapper.map_frame`` alone on the same bytes (no socket, no Zenoh).
 3. ``cmd_vel`` put -> ``D`` command at the robot, p50/p99: a gateway against a fake Khepera III that
    stamps each ``D`` line it reads; each twist has a new forward speed, the next one goes out a random
    fraction of a period after the previous one's ``D`` (so twists arrive at a uniform phase of the
@@ -47,12 +47,13 @@ import zenoh
 from schemas.codec import CODECS
 from schemas.messages import Pose, Twist
 from services.config.runtime import free_tcp_port
+from services.config.settings import convert
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
-from services.real.gateway import Gateway, GatewaySettings
-from services.real.khepera import twist_to_wheels
-from services.real.nmea import NmeaParser, encode_line
-from services.real.tracker import MapperSettings, PoseMapper, Tracker, TrackerSettings
+from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
+from services.real.gateways.khepera import Gateway, GatewaySettings
+from services.real.protocols.khepera import twist_to_wheels
+from services.real.protocols.swistrack import NmeaParser, encode_line
+from services.real.trackers.swistrack import SwisTrackMapper, Tracker, TrackerSettings
 
 BLOCK = zenoh.CongestionControl.BLOCK
 RECV_CHUNK = 65536  # what the tracker reads at most per recv
@@ -119,8 +120,8 @@ def step_lines(number: int, robots: int) -> tuple[bytes, bytes]:
     return b"".join(lines), encode_line("STEP_STOP")
 
 
-def mapper_settings(robots: int) -> MapperSettings:
-    return MapperSettings(ids={i: f"r{i}" for i in range(robots)}, units="mm")
+def tracker_settings(robots: int, **more: object) -> TrackerSettings:
+    return convert({"ids": {i: f"r{i}" for i in range(robots)}, "units": "mm", **more}, TrackerSettings)
 
 
 @contextmanager
@@ -130,7 +131,7 @@ def swistrack_and_tracker(dev: zenoh.Session, swarm: str, robots: int, result: d
     with socket.create_server(("127.0.0.1", 0)) as server, ExitStack() as conns:
         server.settimeout(10.0)
         port = server.getsockname()[1]
-        tracker = Tracker(dev, TrackerSettings(host="127.0.0.1", port=port, mapper=mapper_settings(robots), swarm=swarm, status_every=1e9))
+        tracker = Tracker(dev, tracker_settings(robots, swistrack=f"127.0.0.1:{port}", swarm=swarm, status_every=86_400.0))
         with running(tracker.run, result):
             conn, _ = server.accept()
             conns.enter_context(conn)  # closed once the tracker has stopped: it never sees the server go away
@@ -255,17 +256,17 @@ def tracker_throughput(dev: zenoh.Session, bench: zenoh.Session, robots: int, fr
 
 
 def parse_map(robots: int, frames: int, encode: bool = False) -> float:
-    """Steps/s of ``NmeaParser.feed`` + ``PoseMapper.map`` (and the Pose encoding with ``encode``) alone."""
+    """Steps/s of ``NmeaParser.feed`` + ``SwisTrackMapper.map_frame`` (and the Pose encoding with ``encode``) alone."""
     data = b"".join(b"".join(step_lines(k + 1, robots)) for k in range(frames))
     best = float("inf")
     for _ in range(3):  # best of 3: the least disturbed pass on a shared machine
-        parser, mapper = NmeaParser("2011"), PoseMapper(mapper_settings(robots))
+        parser, mapper = NmeaParser("2011"), SwisTrackMapper(tracker_settings(robots))
         enc = CODECS["pose"].encode
         n = 0
         t0 = time.perf_counter()
         for i in range(0, len(data), RECV_CHUNK):
             for frame in parser.feed(data[i : i + RECV_CHUNK]):
-                poses = mapper.map(frame)
+                poses = mapper.map_frame(frame)
                 if encode:
                     for r, x, y, th in poses:
                         enc(Pose(robot=r, t=1.0, seq=n, x=x, y=y, theta=th, source="tracker"))
@@ -319,8 +320,8 @@ def gateway_latency(dev: zenoh.Session, bench: zenoh.Session, rate: float, twist
     period = 1.0 / rate
     rng = random.Random(0)
     fake = StampedKhepera(FakeKheperaSettings(port=0))
-    # max_accel high: a new speed is commanded whole in the next period (the default 1 m/s^2 ramps it over several)
-    settings = GatewaySettings(robot=robot, host="127.0.0.1", port=0, swarm=swarm, odom_rate=rate, max_accel=1e3, status_every=1e9)
+    # max_accel at its bound: a new speed is commanded (nearly) whole in the next period (the default 1 m/s^2 ramps it over several)
+    options = {"robot": robot, "swarm": swarm, "odom_rate": rate, "max_accel": 50.0, "status_every": 86_400.0}
     raw_at = [0.0]
     raw_done = threading.Event()
 
@@ -332,8 +333,7 @@ def gateway_latency(dev: zenoh.Session, bench: zenoh.Session, rate: float, twist
     counters: dict[str, int] = {}
     size = 0
     with fake, running(fake.serve):
-        settings.port = fake.port
-        gw = StampedGateway(dev, settings)
+        gw = StampedGateway(dev, convert({**options, "khepera": f"127.0.0.1:{fake.port}"}, GatewaySettings))
         with (
             dev.declare_subscriber("bench/raw/twist", on_raw),
             bench.declare_publisher("bench/raw/twist", congestion_control=BLOCK) as raw_pub,

@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 import msgspec
@@ -88,6 +89,28 @@ class Codec(Generic[T]):
 
 
 CODECS: dict[str, Codec] = {kind: Codec(t) for kind, t in MESSAGE_TYPES.items()}
+
+
+class Publication:
+    """One publisher's messages of one kind on one key, numbered: every message it sends gets the next
+    ``seq`` (0, 1, 2, ...: the wire contract's per-publisher sequence, so receivers count gaps).
+
+    put: what sends the encoded bytes (a Zenoh publisher's ``put``; a list's ``append`` in a test).
+    """
+
+    def __init__(self, kind: str, put: Callable[[bytes], object]) -> None:
+        self.kind = kind
+        self.type = MESSAGE_TYPES[kind]
+        self.codec = CODECS[kind]
+        self.put = put
+        self.seq = 0
+
+    def send(self, **fields: object) -> msgspec.Struct:
+        """Build the message with the next ``seq`` (validated as a decoder would: ValueError for a bad field), send it, return it."""
+        msg = self.type(seq=self.seq, **fields)
+        self.put(self.codec.encode(msg))
+        self.seq += 1
+        return msg
 
 
 def decode_data(keys: Keys, key: str, payload: bytes, rejections: Rejections) -> tuple[str, msgspec.Struct] | None:

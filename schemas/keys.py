@@ -6,7 +6,8 @@
     swarm/<swarm>/<robot>/cmd_vel     Twist         the robot's agent -> simulator / gateway
     swarm/<swarm>/<robot>/belief      Belief        the robot's agent -> recorder, viewers
     swarm/<swarm>/clock               Tick          simulator (lockstep) -> agents
-    swarm/<swarm>/<robot>/alive/<role>  liveliness token of each process (role: agent, simulator, ...)
+    swarm/<swarm>/<robot>/alive/<role>  liveliness token of a robot's process (ROBOT_ROLES: agent, gateway)
+    swarm/<swarm>/world/alive/<role>    liveliness token of a world service (WORLD_ROLES: simulator, sense, ...)
 """
 
 from __future__ import annotations
@@ -18,6 +19,12 @@ NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"  # robots, swarms and roles: safe inside
 NAME = re.compile(NAME_PATTERN)
 ROBOT_KINDS = ("pose", "obs", "odom", "cmd_vel", "belief")
 ROOT = "swarm"
+WORLD = "world"  # the robot segment of the world services' tokens
+# Liveliness roles: who declares which token. A robot role's token is under the robot's name
+# (one agent and one gateway per robot); a world role's under ``world`` (one per swarm, or a watcher).
+ROBOT_ROLES = ("agent", "gateway")
+WORLD_ROLES = ("simulator", "sense", "tracker", "recorder", "viewer")
+ROLES = ROBOT_ROLES + WORLD_ROLES
 
 
 def check_name(name: str, what: str) -> str:
@@ -64,6 +71,12 @@ class Keys:
 
     def alive(self, robot: str, role: str) -> str:
         return f"{self.prefix}/{check_name(robot, 'robot')}/alive/{check_name(role, 'role')}"
+
+    def world(self, role: str) -> str:
+        """The token of a world service (one of :data:`WORLD_ROLES`): ``swarm/<swarm>/world/alive/<role>``."""
+        if role not in WORLD_ROLES:
+            raise ValueError(f"unknown world role {role!r}; one of {', '.join(WORLD_ROLES)}")
+        return self.alive(WORLD, role)
 
     def every(self, kind: str) -> str:
         """Wildcard over all robots: ``swarm/<swarm>/*/<kind>``."""

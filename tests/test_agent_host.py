@@ -122,7 +122,7 @@ def test_a_batch_with_a_generator_per_row_equals_each_agent_alone(controller: st
 def test_robots_meeting_neighbours_on_the_fly_grow_their_own_rows_of_a_shared_core() -> None:
     """No fixed graph (a real robot): each robot's Neighbors adds slots to its own row; the batch widens when a
     row outgrows it; the other rows keep their beliefs and get padding; every twist is the robot's own."""
-    from agents.host import shared_core
+    from agents.runtime import shared_core
     from agents.neighbors import Neighbors
     from agents.settings import AgentSettings
     from schemas.messages import Reading
@@ -184,31 +184,24 @@ def test_one_generator_per_row_refuses_what_it_cannot_honour() -> None:
 # ------------------------------------------------------------------ 2. lockstep with late and lost inputs (sans-IO)
 
 
-class _Pub:
-    def __init__(self) -> None:
-        self.sent: list[bytes] = []
-
-    def put(self, payload: bytes) -> None:
-        self.sent.append(payload)
-
-
-def _twists(node) -> list[tuple[int, float, float]]:  # type: ignore[no-untyped-def]
+def _twists(slot) -> list[tuple[int, float, float]]:  # type: ignore[no-untyped-def]
     import msgspec
 
     from schemas.messages import Twist
 
-    out = [msgspec.msgpack.decode(b, type=Twist) for b in node.cmd_pub.sent]
+    out = [msgspec.msgpack.decode(b, type=Twist) for b in slot.sent]
     return [(t.tick, t.u, t.omega) for t in out]
 
 
 def test_a_late_robot_holds_the_others_at_most_the_gather_time_and_every_twist_is_its_own_process() -> None:
-    """Tick by tick, a host and three single agents get the same messages. r2's inputs of tick 5 come late
-    (after the others waited GATHER: they step without it, r2 answers alone); r1's inputs of tick 9 are lost (it
-    skips 9, as alone); r0's odometry of tick 12 comes after tick 13 is complete (skipped). Every robot's twists
-    are its own process's, bit for bit."""
-    from agents import host as host_module
-    from agents.host import AgentHost
-    from agents.node import AgentNode
+    """Tick by tick, a process of three robots and three processes of one robot get the same messages. r2's inputs
+    of tick 5 come late (after the others waited GATHER: they step without it, r2 answers alone); r1's inputs of
+    tick 9 are lost (it skips 9, as alone); r0's odometry of tick 12 comes after tick 13 is complete (skipped).
+    Every robot's twists are its own process's, bit for bit: one runtime, any number of robots."""
+    from collections import deque
+
+    from agents import runtime as runtime_module
+    from agents.runtime import AgentRuntime
     from agents.settings import AgentSettings
     from schemas.messages import Odometry, RangeBearing, Reading, Tick
     from services.config.scenario import PROFILES
@@ -219,13 +212,16 @@ def test_a_late_robot_holds_the_others_at_most_the_gather_time_and_every_twist_i
     def settings() -> list[AgentSettings]:
         return [AgentSettings.from_scenario(scn, r, controller="bayesian", clock="lockstep", belief_every=0) for r in names]
 
-    host = AgentHost(None, settings())  # type: ignore[arg-type]
-    alone = [AgentNode(None, s) for s in settings()]  # type: ignore[arg-type]
-    for node in [*host.nodes, *alone]:
-        node.cmd_pub, node.belief_pub = _Pub(), _Pub()
+    host = AgentRuntime(None, settings())  # type: ignore[arg-type]
+    alone = [AgentRuntime(None, [s]) for s in settings()]  # type: ignore[arg-type]
+    slots = [*host.slots, *(a.slots[0] for a in alone)]
+    for slot in slots:
+        slot.sent = []
+        slot.cmd.put = slot.sent.append
     world = np.random.default_rng(5)
-    pending = [__import__("collections").deque() for _ in names]
-    first_ready: dict[int, float] = {}
+    runtimes = [host, *alone]
+    pending = {id(rt): [deque() for _ in rt.slots] for rt in runtimes}
+    first_ready: dict[int, dict[int, float]] = {id(rt): {} for rt in runtimes}
     held: dict[int, list] = {}  # tick -> messages delivered later
 
     def inputs(step: int, t: float, r: str):  # type: ignore[no-untyped-def]
@@ -237,29 +233,28 @@ def test_a_late_robot_holds_the_others_at_most_the_gather_time_and_every_twist_i
         return odom, obs
 
     def deliver(i: int, msgs) -> None:  # type: ignore[no-untyped-def]
-        for m in msgs:
-            (host.nodes[i].inbox.add_odom if isinstance(m, Odometry) else host.nodes[i].inbox.add_obs)(m)
-            (alone[i].inbox.add_odom if isinstance(m, Odometry) else alone[i].inbox.add_obs)(m)
+        for slot in (host.slots[i], alone[i].slots[0]):
+            for m in msgs:
+                (slot.inbox.add_odom if isinstance(m, Odometry) else slot.inbox.add_obs)(m)
+
+    def serve(rt, expire: bool = False) -> None:  # type: ignore[no-untyped-def]
+        p, f = pending[id(rt)], first_ready[id(rt)]
+        for slot, q in zip(rt.slots, p):
+            q.extend(slot.inbox.ready())
+        if expire:
+            for k in f:
+                f[k] -= runtime_module.GATHER
+        rt._step_ready(p, f)
 
     def serve_alone() -> None:
-        for node in alone:
-            for ready in node.inbox.ready():
-                node.step(ready.tick.t, ready.odom, ready.obs.readings, ready.tick.step)
-
-    def serve_host(expire: bool = False) -> None:
-        for node, p in zip(host.nodes, pending):
-            p.extend(node.inbox.ready())
-        if expire:
-            for k in first_ready:
-                first_ready[k] -= host_module.GATHER
-        host._step_ready(pending, first_ready)
+        for rt in alone:
+            serve(rt)
 
     for step in range(20):
         t = step * 0.064
         tick = Tick(t=t, seq=step, step=step, dt=0.064)
-        for node in alone:
-            node.inbox.add_tick(tick)
-        assert host._take_tick(tick)
+        for rt in runtimes:
+            assert rt._take_tick(tick)
         for i, r in enumerate(names):
             odom, obs = inputs(step, t, r)
             if (r, step) == ("r2", 5):
@@ -272,27 +267,55 @@ def test_a_late_robot_holds_the_others_at_most_the_gather_time_and_every_twist_i
             else:
                 deliver(i, [odom, obs])
         serve_alone()
-        serve_host()
+        serve(host)
         if step == 5:
-            assert [len(_twists(n)) for n in host.nodes] == [5, 5, 5], "r0 and r1 wait for r2 (within GATHER)"
-            serve_host(expire=True)
-            assert [len(_twists(n)) for n in host.nodes] == [6, 6, 5], "after GATHER, r0 and r1 step without r2"
+            assert [len(_twists(n)) for n in host.slots] == [5, 5, 5], "r0 and r1 wait for r2 (within GATHER)"
+            serve(host, expire=True)
+            assert [len(_twists(n)) for n in host.slots] == [6, 6, 5], "after GATHER, r0 and r1 step without r2"
             deliver(2, held.pop(5))
             serve_alone()
-            serve_host()
-            assert [len(_twists(n)) for n in host.nodes] == [6, 6, 6]
+            serve(host)
+            assert [len(_twists(n)) for n in host.slots] == [6, 6, 6]
         if step == 9:
-            serve_host(expire=True)  # r1's inputs never come: the others go on after GATHER
+            serve(host, expire=True)  # r1's inputs never come: the others go on after GATHER
         if step == 13:
             deliver(0, held.pop(12))  # too late: tick 13 is complete, 12 was skipped
             serve_alone()
-            serve_host()
+            serve(host)
     for i, r in enumerate(names):
-        assert _twists(host.nodes[i]) == _twists(alone[i]), r
-        assert host.nodes[i].stats["skipped_ticks"] == alone[i].stats["skipped_ticks"]
-    assert [n.stats["skipped_ticks"] for n in host.nodes] == [1, 1, 0]
-    assert [len(_twists(n)) for n in host.nodes] == [19, 19, 20]
+        assert _twists(host.slots[i]) == _twists(alone[i].slots[0]), r
+        assert host.slots[i].stats["skipped_ticks"] == alone[i].slots[0].stats["skipped_ticks"]
+    assert [n.stats["skipped_ticks"] for n in host.slots] == [1, 1, 0]
+    assert [len(_twists(n)) for n in host.slots] == [19, 19, 20]
     assert host.stats["partial_steps"] >= 3
+
+
+def test_a_re_sent_tick_is_answered_again_only_when_it_is_the_last_one_answered() -> None:
+    """After an outage the simulator sends its tick again: a robot that answered it repeats its twist (the same
+    numbers); a robot that had not answered it yet (its inputs late) does not invent an answer."""
+    from agents.runtime import AgentRuntime
+    from agents.settings import AgentSettings
+    from schemas.messages import Odometry, RangeBearing, Tick
+    from services.config.scenario import PROFILES
+
+    rt = AgentRuntime(None, [AgentSettings.from_scenario(PROFILES["fig6b"], r, clock="lockstep", belief_every=0) for r in ("r0", "r1")])  # type: ignore[arg-type]
+    for slot in rt.slots:
+        slot.sent = []
+        slot.cmd.put = slot.sent.append
+    tick = Tick(t=0.0, seq=0, step=0, dt=0.064)
+    assert rt._take_tick(tick)
+    odom = Odometry(robot="r0", t=0.0, seq=0, u=0.0, omega=0.0, x=0.0, y=0.0, theta=0.0, tick=0)
+    rt.slots[0].inbox.add_odom(odom)
+    rt.slots[0].inbox.add_obs(RangeBearing(robot="r0", t=0.0, seq=0, tick=0))
+    from collections import deque
+
+    pending = [deque(rt.slots[0].inbox.ready()), deque()]
+    first: dict[int, float] = {0: -1.0}  # r1 has been late for longer than GATHER
+    rt._step_ready(pending, first)
+    assert [len(_twists(s)) for s in rt.slots] == [1, 0]
+    assert rt._take_tick(tick)  # the same tick again
+    assert [len(_twists(s)) for s in rt.slots] == [2, 0] and _twists(rt.slots[0])[0] == _twists(rt.slots[0])[1]
+    assert [s.stats["answers_repeated"] for s in rt.slots] == [1, 0]
 
 
 # ------------------------------------------------------------------ 3. the process
@@ -359,7 +382,7 @@ def test_a_host_killed_mid_run_drops_its_robots_and_the_others_gather(tmp_path: 
 
     from agents.core.world import pairwise_rmse
     from services.config.scenario import PROFILES
-    from services.sim.launcher import LaunchSettings, launch
+    from services.launch.sim import LaunchSettings, launch
 
     scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=30.0, world=msgspec.structs.replace(PROFILES["fig6b"].world, robots=6))
     holder: dict[str, list] = {}

@@ -1,8 +1,12 @@
-"""The Khepera III gateway against the fake Khepera: real TCP, a real bus (router + sessions on loopback)."""
+"""The Khepera III gateway and its drive model: the sans-IO drive model's rules, then the gateway against the fake
+Khepera on real TCP and a real bus (router + sessions on loopback). The fault tests read what the fake robot itself
+received (its ``received`` and ``speed_log``), never the gateway's own account of what it sent."""
 
 from __future__ import annotations
 
 import math
+import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -15,10 +19,74 @@ import zenoh
 from schemas.codec import CODECS
 from schemas.messages import Odometry, Twist
 from services.config.runtime import free_tcp_port
+from services.config.settings import convert
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
-from services.real.gateway import Gateway, GatewaySettings
-from services.real.khepera import twist_to_wheels
+from services.real.drive import DriveModel, DriveSettings
+from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
+from services.real.gateways.khepera import Gateway, GatewaySettings
+from services.real.protocols.khepera import UNITS_PER_MMS, twist_to_wheels
+from waiting import wait_for
+
+SWARM = [sys.executable, "-m", "services.cli"]
+UNITS_PER_M = 1000.0 * UNITS_PER_MMS  # motor units per m/s of wheel speed
+FULL = round(0.3 * UNITS_PER_M)  # 43 203: the regulated maximum
+
+
+# ------------------------------------------------------------------ the drive model (sans-IO)
+
+
+def drive(period: float = 0.05, **limits: float) -> DriveModel:
+    return DriveModel(convert(limits, DriveSettings), period)
+
+
+def test_the_deadman_stops_at_once_and_counts_once() -> None:
+    d = drive(cmd_timeout=0.5, max_accel=50.0)
+    d.twist(0.2, 0.0, now=0.0)
+    assert d.command(0.05) == pytest.approx((0.2, 0.2))
+    assert d.command(0.5) == pytest.approx((0.2, 0.2))  # 0.5 s after the twist: still valid
+    assert d.command(0.55) == (0.0, 0.0)  # past the deadman: zero at once, not along the ramp
+    assert d.command(0.60) == (0.0, 0.0) and d.stats["deadman_stops"] == 1
+
+
+def test_the_acceleration_step_runs_on_the_commands_own_clock_and_never_widens() -> None:
+    """Steps of max_accel * (time since the previous command), capped at the period: a loop that stalls for 3 s
+    (an encoder read that failed, a late reply) does not let the next command through whole."""
+    d = drive(period=0.05, max_accel=1.0)
+    d.twist(0.3, 0.0, now=0.0)
+    assert d.command(0.0) == pytest.approx((0.05, 0.05))  # the first command: one period's step from standstill
+    d.twist(0.3, 0.0, now=3.0)
+    assert d.command(3.0) == pytest.approx((0.10, 0.10))  # 3 s later: still one period's step, not 3 m/s of ramp
+    assert d.command(3.01) == pytest.approx((0.11, 0.11))  # 10 ms later: a 10 ms step
+    assert d.stats["limited_commands"] == 3
+
+
+def test_the_velocity_limit_keeps_the_curvature() -> None:
+    d = drive(max_accel=50.0, max_speed=0.3, axle=0.1)
+    for k in range(20):
+        d.twist(1.0, 2.0, now=0.05 * k)  # wheels 0.9 and 1.1 m/s: both scaled by 0.3 / 1.1
+        left, right = d.command(0.05 * k)
+    assert right == pytest.approx(0.3) and left == pytest.approx(0.9 * 0.3 / 1.1)
+
+
+def test_stop_zeroes_and_the_ramp_starts_again_from_zero() -> None:
+    d = drive(max_accel=1.0)
+    for k in range(10):
+        d.twist(0.3, 0.0, now=0.05 * k)
+        d.command(0.05 * k)
+    assert d.wheels == pytest.approx((0.3, 0.3))
+    assert d.stop(0.5) == (0.0, 0.0)
+    d.twist(0.3, 0.0, now=0.55)
+    assert d.command(0.55) == pytest.approx((0.05, 0.05))
+
+
+def test_a_non_finite_twist_is_refused_and_changes_nothing() -> None:
+    d = drive(max_accel=50.0)
+    d.twist(0.1, 0.0, now=0.0)
+    assert not d.twist(math.nan, 0.0, now=0.01) and not d.twist(0.1, math.inf, now=0.01)
+    assert d.command(0.02) == pytest.approx((0.1, 0.1)) and d.stats["rejected_twists"] == 2
+
+
+# ------------------------------------------------------------------ the gateway in this process
 
 
 @contextmanager
@@ -34,31 +102,23 @@ def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-unty
         assert not th.is_alive()
 
 
-def wait_for(cond, timeout: float, what: str) -> float:  # type: ignore[no-untyped-def]
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, f"{what} not within {timeout:g} s"
-        time.sleep(0.005)
-    return time.monotonic() - t0
-
-
 @pytest.fixture
-def bus() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+def bus() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     with zenoh.open(make_config(ZenohOptions(mode="router", listen=(endpoint,)))):
         with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as a, zenoh.open(
             make_config(ZenohOptions(mode="client", connect=(endpoint,)))
         ) as b:
-            yield a, b
+            yield a, b, endpoint
 
 
 def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # type: ignore[no-untyped-def]
-    gw_session, test_session = bus
+    gw_session, test_session, _ = bus
     port = free_tcp_port()
     fake = FakeKhepera(FakeKheperaSettings(port=port, encoder_start=2**31 - 3000))  # the encoders wrap during the run
     odoms: list[Odometry] = []
     dec = msgspec.msgpack.Decoder(Odometry)
-    settings = GatewaySettings(robot="k1", host="127.0.0.1", port=port, cmd_timeout=0.5, odom_rate=20.0, max_accel=1.0)
+    settings = convert({"robot": "k1", "khepera": f"127.0.0.1:{port}", "cmd_timeout": 0.5, "odom_rate": 20.0, "max_accel": 1.0}, GatewaySettings)
     gw = Gateway(gw_session, settings)
     pub = test_session.declare_publisher("swarm/demo/k1/cmd_vel")
     sub = test_session.declare_subscriber("swarm/demo/k1/odom", lambda s: odoms.append(dec.decode(s.payload.to_bytes())))
@@ -85,7 +145,7 @@ def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # typ
             t_end = time.monotonic() + 2.0
             while time.monotonic() < t_end:
                 send(0.1, 0.5)
-                time.sleep(0.05)
+                time.sleep(0.05)  # the agent's 20 Hz of twists: the input being driven, not a synchronisation
             # commands stop: zero speeds within cmd_timeout + 100 ms of the last twist
             send(0.1, 0.5)
             t_last = time.monotonic()
@@ -93,7 +153,7 @@ def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # typ
             stopped = time.monotonic() - t_last
             print(f"deadman: wheels at zero {stopped:.3f} s after the last twist (cmd_timeout 0.5 s)")
             assert stopped <= 0.5 + 0.1
-            assert gw.stats["deadman_stops"] >= 1
+            assert gw.counters()["deadman_stops"] >= 1
             # at rest again: odometry from the encoders against the robot's true motion
             n_stop = len(odoms)
             wait_for(lambda: len(odoms) >= n_stop + 3, 5.0, "odometry at rest")
@@ -106,10 +166,11 @@ def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # typ
             assert odo == pytest.approx(travelled, rel=0.01)
             assert (o1.theta - o0.theta) == pytest.approx(th1 - th0, rel=0.01)
             assert math.hypot(o1.x - x1, o1.y - y1) < 0.01 * travelled  # the same end point: the odometry frame is the start's
+            assert [o.seq for o in odoms] == list(range(len(odoms)))
         # the robot's endpoint went away; another comes up on the same port: the gateway reconnects and drives it
         fake2 = FakeKhepera(FakeKheperaSettings(port=port))
         with fake2, running(fake2.serve):
-            wait_for(lambda: gw.stats["reconnects"] >= 1, 15.0, "reconnection")
+            wait_for(lambda: gw.counters()["reconnects"] >= 1, 15.0, "reconnection")
             wait_for(lambda: (send(0.05, 0.0), fake2.speeds)[1] == twist_to_wheels(0.05, 0.0), 5.0, "driving after the reconnection")
             # the gateway stops: its last word to the robot is zero speeds
             gw_stop.set()
@@ -126,18 +187,161 @@ def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # typ
     pub.undeclare()
 
 
+# ------------------------------------------------------------------ the gateway as a process, and its faults
+
+
+class Rig:
+    """A fake Khepera in this process, a router session, a twist publisher, and ``swarm gateway`` as a process."""
+
+    def __init__(self, procs, endpoint: str, session: zenoh.Session, fake: FakeKhepera) -> None:  # type: ignore[no-untyped-def]
+        self.procs, self.endpoint, self.session, self.fake = procs, endpoint, session, fake
+        self.pub = session.declare_publisher("swarm/demo/r0/cmd_vel")
+        self.seq = 0
+        self.gw = None
+
+    def start(self, *extra: str):  # type: ignore[no-untyped-def]
+        self.gw = self.procs.start([*SWARM, "gateway", "--robot", "r0", "--khepera", f"127.0.0.1:{self.fake.port}", "--connect", self.endpoint,
+                                    "--mode", "client", *extra])  # fmt: skip
+        return self.gw
+
+    def send(self, u: float, omega: float = 0.0) -> None:
+        self.pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=self.seq, u=u, omega=omega)))
+        self.seq += 1
+
+    def drive_for(self, seconds: float, u: float) -> None:
+        """An agent's twists at 20 Hz for ``seconds``: the input the gateway drives from (its pace, not a synchronisation)."""
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.send(u)
+            time.sleep(0.05)
+
+    def applied(self, since: float = 0.0) -> list[tuple[float, int, int]]:
+        """Every speed command the robot applied after ``since`` (monotonic)."""
+        return [e for e in list(self.fake.speed_log) if e[0] > since]
+
+
+@pytest.fixture
+def rig(procs, bus) -> Iterator[Rig]:  # type: ignore[no-untyped-def]
+    _, session, endpoint = bus
+    with FakeKhepera(FakeKheperaSettings(port=0)) as fake, running(fake.serve):
+        r = Rig(procs, endpoint, session, fake)
+        yield r
+        r.pub.undeclare()
+
+
+def steps(log: list[tuple[float, int, int]]) -> list[int]:
+    """The change of each wheel from one applied command to the next [motor units]."""
+    return [max(abs(b[1] - a[1]), abs(b[2] - a[2])) for a, b in zip(log, log[1:])]
+
+
+@pytest.mark.parametrize("fault", ["silent", "garbage"])
+def test_encoder_failures_never_widen_an_acceleration_step(rig: Rig, fault: str) -> None:
+    """Encoder reads that fail (no `R` reply, or garbage) once let the next command through whole: the first
+    non-zero command was D,43203,43203 (full speed) instead of one period's step (--max-accel 1 at 20 Hz:
+    0.05 m/s = 7201 units). Read from the robot's own log: every applied command within one step of the last."""
+    gw = rig.start("--max-accel", "1", "--odom-rate", "20")
+    wait_for(lambda: len(rig.applied()) >= 3, 30.0, "the gateway's first commands")
+    getattr(rig.fake, fault).add("R")
+    reads = sum(1 for _, _, ln in rig.fake.received if ln.startswith("R"))
+    wait_for(lambda: sum(1 for _, _, ln in rig.fake.received if ln.startswith("R")) >= reads + 10, 10.0, "ten failed encoder reads")
+    t_fault = time.monotonic()
+    rig.drive_for(2.0, 0.3)  # full speed asked while the encoders still fail
+    log = rig.applied(since=t_fault)
+    bound = math.ceil(1.0 * 0.05 * UNITS_PER_M) + 1  # max_accel x period, and a unit of rounding
+    print(f"[{fault} R] applied {[(l, r) for _, l, r in log[:8]]} ...; largest step {max(steps(log))} units (bound {bound})")
+    assert log and max(steps(rig.applied(since=t_fault - 1.0))) <= bound, f"a step wider than max_accel * period: {log[:10]}"
+    assert max(l for _, l, _ in log) >= 0.9 * FULL  # the ramp went on: full speed reached along it
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=10) == 0, gw.output()
+    wait_for(lambda: rig.fake.speeds == (0, 0), 2.0, "zero speeds at exit")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
+def test_every_stop_signal_leaves_the_wheels_at_zero(rig: Rig, sig: signal.Signals) -> None:
+    """SIGHUP (what a dropped SSH session sends) once ended a driving gateway with status -1 and the robot's last
+    command D,43203,43203 left running; now it stops as SIGINT does: zero speeds, exit 0."""
+    gw = rig.start("--max-accel", "20")
+    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
+    t_end = time.monotonic() + 10.0
+    while rig.fake.speeds[0] < 0.9 * FULL:
+        assert time.monotonic() < t_end, f"the robot never reached full speed: {rig.fake.speeds}\n{gw.output()}"
+        rig.drive_for(0.1, 0.3)
+    t_sig = time.monotonic()
+    gw.send_signal(sig)
+    rc = gw.wait(timeout=10)
+    last = rig.fake.speed_log[-1]
+    print(f"[{sig.name}] exit {rc}; the robot's last command {last[1:]} {last[0] - t_sig:.3f} s after the signal")
+    assert rc == 0, gw.output()
+    wait_for(lambda: rig.fake.speeds == (0, 0), 2.0, f"zero speeds after {sig.name}")
+    assert rig.fake.speed_log[-1][1:] == (0, 0)
+
+
+def test_a_reconnected_robot_is_stopped_before_anything_else(rig: Rig) -> None:
+    """A robot keeps its last speeds while its serial line is down; the first command of the new connection is zero
+    speeds, before any encoder read or speed from the old ramp."""
+    gw = rig.start("--max-accel", "20")
+    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
+    while rig.fake.speeds[0] < 0.9 * FULL:
+        rig.drive_for(0.1, 0.3)
+    rig.fake.drop()
+    wait_for(lambda: rig.fake.connections >= 2 and any(c == 2 for _, c, _ in rig.fake.received), 15.0, "the gateway's reconnection")
+    rig.drive_for(0.5, 0.3)  # twists keep coming: the gateway must still not resume at the old speed
+    first = [ln for _, c, ln in rig.fake.received if c == 2][:3]
+    print(f"after the reconnection the robot received first: {first}")
+    assert first[0] == "D,l0,l0", first
+    new = [e for e in rig.fake.speed_log if e[0] > min(t for t, c, _ in rig.fake.received if c == 2)]
+    assert new[0][1:] == (0, 0) and max(steps(new)) <= math.ceil(20 * 0.05 * UNITS_PER_M) + 1
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=10) == 0
+
+
+def test_a_slow_robot_is_named_in_one_warning_line(rig: Rig) -> None:
+    """A robot answering in 0.35 s (the reply timeout is 0.2 s) was never driven: reconnects every second and only
+    the counters said why. Now one warning line names it and the delay measured; with --reply-timeout above the
+    delay it is driven."""
+    rig.fake.reply_delay = 0.35
+    gw = rig.start()
+    line = gw.wait_for_line("later than the reply timeout", stream="stderr", timeout=30)
+    print(f"warning: {line.strip()}")
+    assert "answers" in line and "after 0.3" in line and "--reply-timeout" in line
+    wait_for(lambda: rig.fake.connections >= 4, 30.0, "three more connection attempts")
+    warned = [ln for ln in gw.lines["stderr"] if "later than the reply timeout" in ln]
+    assert len(warned) == 1, warned  # one line, not one per reconnection
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=15) == 0
+    n = len(rig.fake.speed_log)
+    slow = rig.start("--reply-timeout", "0.6", "--odom-rate", "4", "--max-accel", "20", "--cmd-timeout", "1")
+    t_end = time.monotonic() + 30.0
+    while not any(l > 0 for _, l, _ in rig.fake.speed_log[n:]):
+        assert time.monotonic() < t_end, f"never driven with --reply-timeout 0.6\n{slow.output()}"
+        rig.drive_for(0.2, 0.1)
+    slow.send_signal(signal.SIGINT)
+    assert slow.wait(timeout=15) == 0
+    assert "late_replies 0" in slow.output(), slow.output()
+
+
+def test_a_non_finite_twist_is_counted_and_the_gateway_drives_on(rig: Rig) -> None:
+    """A payload with u = NaN is refused (counted in rejected_twists); the next good twist drives the robot."""
+    gw = rig.start("--max-accel", "20")
+    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
+    bad = msgspec.msgpack.encode({"robot": "r0", "t": time.time(), "seq": 0, "u": math.nan, "omega": 0.0})
+    rig.pub.put(bad)
+    rig.drive_for(1.0, 0.2)
+    assert rig.fake.speeds[0] > 0, gw.output()
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=10) == 0
+    assert "rejected_twists 1" in gw.output(), gw.output()
+
+
 def test_the_commands_as_processes(procs) -> None:  # type: ignore[no-untyped-def]
     """swarm fake-khepera + swarm gateway, as a user runs them: odometry on the bus, a clean exit, counters printed."""
-    import sys
-
-    swarm = [sys.executable, "-m", "services.cli"]
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    procs.start([*swarm, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
-    fake = procs.start([*swarm, "fake-khepera", "--port", "0"])
+    procs.start([*SWARM, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+    fake = procs.start([*SWARM, "fake-khepera", "--port", "0"])
     port = int(fake.wait_for_line("listening on", timeout=30).rsplit(":", 1)[1])
     got: list[bytes] = []
     with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.declare_subscriber("swarm/demo/k7/odom", lambda x: got.append(x.payload.to_bytes())):
-        gw = procs.start([*swarm, "gateway", "--robot", "k7", "--khepera", f"127.0.0.1:{port}", "--connect", endpoint, "--mode", "client"])
+        gw = procs.start([*SWARM, "gateway", "--robot", "k7", "--khepera", f"127.0.0.1:{port}", "--connect", endpoint, "--mode", "client"])
         wait_for(lambda: len(got) >= 10, 30.0, "odometry from the gateway process")
     gw.send_signal(2)
     assert gw.wait(timeout=10) == 0

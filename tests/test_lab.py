@@ -22,10 +22,11 @@ import pytest
 
 from services.config.lab import Lab, LabError, decode_lab, encode_lab, load_lab
 from services.config.runtime import free_tcp_port
-from services.real.fake_lab import FakeLab, FakeLabSettings
-from services.real.lab import fake_ports
-from services.real.nmea import NmeaParser
-from services.real.tracker import MapperSettings, PoseMapper
+from services.real.fakes.lab import FakeLab, FakeLabSettings
+from services.launch.lab import fake_ports
+from services.real.protocols.swistrack import NmeaParser
+from services.config.settings import convert
+from services.real.trackers.swistrack import SwisTrackMapper, TrackerSettings
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "labs" / "mixed-2real-2sim.toml"
 SWARM = [sys.executable, "-m", "services.cli"]
@@ -140,11 +141,11 @@ def test_swarm_lab_refuses_a_bad_lab_file_in_one_line(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- the fake lab
 
 
-def _track(lab: FakeLab, layout: str, mapper: MapperSettings, seconds: float) -> tuple[list, PoseMapper, NmeaParser]:
+def _track(lab: FakeLab, layout: str, tracker: dict, seconds: float) -> tuple[list, SwisTrackMapper, NmeaParser]:
     stop = threading.Event()
     th = threading.Thread(target=lab.serve, args=(stop,))
     th.start()
-    parser, m = NmeaParser(layout), PoseMapper(mapper)
+    parser, m = NmeaParser(layout), SwisTrackMapper(convert(tracker, TrackerSettings))
     out = []
     try:
         with socket.create_connection(("127.0.0.1", lab.camera.port), timeout=2) as c:
@@ -152,7 +153,7 @@ def _track(lab: FakeLab, layout: str, mapper: MapperSettings, seconds: float) ->
             deadline = time.monotonic() + seconds
             while time.monotonic() < deadline:
                 for f in parser.feed(c.recv(65536)):
-                    out.append(m.map(f))
+                    out.append(m.map_frame(f))
     finally:
         stop.set()
         th.join(10)
@@ -163,9 +164,10 @@ def _track(lab: FakeLab, layout: str, mapper: MapperSettings, seconds: float) ->
 @pytest.mark.parametrize(("layout", "units"), [("2011", "mm"), ("2022", "m")])
 def test_the_fake_camera_shows_the_fake_robots_true_poses(layout: str, units: str) -> None:
     truth = {"a": (0.4, -0.3, 1.0), "b": (-1.2, 0.8, -2.9)}
-    s = FakeLabSettings(robots=["a", "b"], poses=truth, swistrack_port=0, ids={"a": 8, "b": 11}, layout=layout, units=units, camera_noise=0.005, heading_noise=0.02)
+    s = convert(dict(robots=["a", "b"], poses=truth, swistrack_port=0, ids={"a": 8, "b": 11}, layout=layout, units=units, camera_noise=0.005,
+                     heading_noise=0.02), FakeLabSettings)  # fmt: skip
     with FakeLab(s, np.random.default_rng(1)) as lab:
-        frames, mapper, parser = _track(lab, layout, MapperSettings(ids={8: "a", 11: "b"}, units=units), 1.0)
+        frames, mapper, parser = _track(lab, layout, dict(ids={8: "a", 11: "b"}, units=units, layout=layout), 1.0)
     assert 20 <= len(frames) <= 40  # 30 steps per second
     assert parser.stats["bad_checksum"] == parser.stats["malformed"] == 0
     got = {r: np.array([p[1:] for f in frames for p in f if p[0] == r]) for r in truth}
@@ -178,8 +180,8 @@ def test_the_fake_camera_shows_the_fake_robots_true_poses(layout: str, units: st
 
 def test_anonymous_blobs_are_associated_and_a_hidden_robot_is_lost() -> None:
     truth = {"a": (0.4, -0.3, 1.0), "b": (-1.2, 0.8, -2.9)}
-    s = FakeLabSettings(robots=["a", "b"], poses=truth, swistrack_port=0, camera_noise=0.002, hide={"b": (0.3, 5.0)})
-    mapper = MapperSettings(associate=True, initial={"a": (0.35, -0.3), "b": (-1.15, 0.85)}, lost_after=10)
+    s = convert(dict(robots=["a", "b"], poses=truth, swistrack_port=0, camera_noise=0.002, hide={"b": (0.3, 5.0)}), FakeLabSettings)
+    mapper = dict(associate=True, initial={"a": (0.35, -0.3), "b": (-1.15, 0.85)}, lost_after=10)
     with FakeLab(s, np.random.default_rng(2)) as lab:
         frames, m, _ = _track(lab, "2011", mapper, 1.2)
     first = {p[0]: p for p in frames[0]}
@@ -281,15 +283,17 @@ def test_a_lab_process_that_dies_ends_the_run_incomplete(procs, tmp_path: Path) 
     log = out / "logs" / "gateway-r1.log"
     while time.monotonic() < deadline and not (log.exists() and "gateway r1:" in log.read_text()):
         time.sleep(0.2)
-    pid = _pid_of(f"--robot r1 --khepera {lab.robots[1].khepera}")
+    pid = _pid_of("gateway-r1.toml")  # r1's gateway: `swarm gateway --settings <the run's private folder>/gateway-r1.toml`
     assert pid is not None
+    args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    private = Path(args[args.index(b"--settings") + 1].decode()).parent  # every process of this lab reads a file in it
     os.kill(pid, signal.SIGKILL)
     rc = p.wait(60)
     p.close_streams()
     text = p.output()
     assert rc == 1, text
     assert "run INCOMPLETE: exited during the run: gateway-r1 (status -9)" in text
-    assert _pid_of(lab.swarm, missing_ok=True) is None  # every process of the lab is gone
+    assert _pid_of(str(private), missing_ok=True) is None  # every process of the lab is gone
 
 
 def _pid_of(needle: str, missing_ok: bool = False) -> int | None:

@@ -22,12 +22,11 @@ from schemas.messages import RangeBearing
 from services.cli import main
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
-from services.real.gateway import COUNTERS as GATEWAY_COUNTERS
-from services.real.gateway import RAB_COUNTERS
-from services.real.gateway import Gateway, GatewaySettings
-from services.real.nmea import encode_line
-from services.real.rab import COUNTERS, MAX_LINE, BoardReading, RabParser
+from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
+from services.config.settings import convert
+from services.real.gateways.khepera import Gateway, GatewaySettings
+from services.real.protocols.swistrack import encode_line
+from services.real.protocols.rab import COUNTERS, MAX_LINE, BoardReading, RabParser
 
 SWARM = [sys.executable, "-m", "services.cli"]
 DROPS = ("bad_checksum", "malformed", "overlong", "unknown")  # every line is a reading or exactly one of these
@@ -289,7 +288,8 @@ def test_gateway_publishes_board_readings_as_obs_and_reconnects(bus) -> None:  #
     kport, bport = free_tcp_port(), free_tcp_port()
     fake = FakeKhepera(FakeKheperaSettings(port=kport))
     # 5 -> r0: a map shared by the swarm's gateways lists this robot too
-    settings = GatewaySettings(robot="r0", host="127.0.0.1", port=kport, rab_host="127.0.0.1", rab_port=bport, rab_ids={3: "r1", 4: "r2", 5: "r0"})
+    settings = convert({"robot": "r0", "khepera": f"127.0.0.1:{kport}", "rab": {"endpoint": f"127.0.0.1:{bport}", "ids": {3: "r1", 4: "r2", 5: "r0"}}},
+                       GatewaySettings)  # fmt: skip
     gw = Gateway(gw_session, settings)
     rejections = Rejections()
     obs: list[RangeBearing | None] = []
@@ -305,9 +305,10 @@ def test_gateway_publishes_board_readings_as_obs_and_reconnects(bus) -> None:  #
 
     def send(conn: socket.socket, chunk: bytes, lines: int, noise: int = 0) -> None:
         """One chunk, then wait until the gateway has parsed it: every chunk is a recv() batch of its own."""
-        want_lines, want_noise = gw.rab_parser.stats["lines"] + lines, gw.rab_parser.stats["noise_bytes"] + noise
+        parser = gw.board.parser  # type: ignore[union-attr]
+        want_lines, want_noise = parser.stats["lines"] + lines, parser.stats["noise_bytes"] + noise
         conn.sendall(chunk)
-        wait_for(lambda: gw.rab_parser.stats["lines"] >= want_lines and gw.rab_parser.stats["noise_bytes"] >= want_noise, 5.0, f"the gateway parsing {chunk!r}")
+        wait_for(lambda: parser.stats["lines"] >= want_lines and parser.stats["noise_bytes"] >= want_noise, 5.0, f"the gateway parsing {chunk!r}")
 
     try:
         with fake, running(fake.serve):
@@ -329,7 +330,7 @@ def test_gateway_publishes_board_readings_as_obs_and_reconnects(bus) -> None:  #
             with board_server(bport) as server:
                 conn, _ = server.accept()
                 with conn:
-                    wait_for(lambda: gw.rab_stats["reconnects"] == 1, 5.0, "reconnection")
+                    wait_for(lambda: gw.counters()["rab_reconnects"] == 1, 5.0, "reconnection")
                     send(conn, line(3, "0.9", "-3.0") + line(4, "1.1", "0.75"), 2)
                     wait_for(lambda: len(obs) >= 3, 5.0, "obs after the reconnection")
                     t2 = time.time()
@@ -351,8 +352,8 @@ def test_gateway_publishes_board_readings_as_obs_and_reconnects(bus) -> None:  #
     assert [(r.neighbor, r.range, r.bearing) for r in m3.readings] == [("r1", 0.9, -3.0), ("r2", 1.1, 0.75)]
     assert t0 <= m1.t <= m2.t <= t1 <= m3.t <= t2  # stamped with the wall time of arrival
     assert all(r.t == m.t for m in (m1, m2, m3) for r in m.readings) and all(m.tick is None for m in (m1, m2, m3))
-    # the gateway's own counters, unchanged, and every board counter
-    assert set(result) == {*GATEWAY_COUNTERS, "malformed_replies", "rejected_twists", *(f"rab_{k}" for k in (*RAB_COUNTERS, *COUNTERS))}
+    # every board counter beside the gateway's: its link's, its own and its parser's
+    assert {k for k in result if k.startswith("rab_")} == {f"rab_{k}" for k in ("reconnects", "links_lost", "obs", "unknown_ids", "own_ids", *COUNTERS)}
     assert result["odometry"] >= 1 and result["reconnects"] == 0  # the robot's link never dropped
     assert {k: result[f"rab_{k}"] for k in ("reconnects", "obs", "unknown_ids", "own_ids", "lines", "readings", "malformed", "noise_bytes")} == {
         "reconnects": 1, "obs": 3, "unknown_ids": 1, "own_ids": 1, "lines": 8, "readings": 7, "malformed": 1, "noise_bytes": 11,

@@ -20,11 +20,12 @@ import pytest
 import zenoh
 
 from services.cli import main
-from services.config.runtime import free_tcp_port
+from services.config.runtime import STOP_SIGNALS, free_tcp_port
 from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
 from services.record.mcap_io import read_records
-from services.sim import launcher
+from services.launch import context
+from services.launch import sim as launch_sim
 from waiting import wait_until_matched
 
 SWARM = [sys.executable, "-m", "services.cli"]
@@ -116,7 +117,7 @@ def in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Every test runs in its tmp folder (default outputs such as out/sim land there, never in the clone),
     and in-process commands' signal handlers (stop_on_signals) are undone afterwards."""
     monkeypatch.chdir(tmp_path)
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS}
     yield
     for s, h in handlers.items():
         signal.signal(s, h)
@@ -132,9 +133,9 @@ def nothing_starts(monkeypatch: pytest.MonkeyPatch) -> None:
 
         return boom
 
-    monkeypatch.setattr(launcher, "session", started("a zenoh session"))
-    monkeypatch.setattr(launcher, "AgentProcesses", started("agent processes"))
-    monkeypatch.setattr(launcher, "RecorderThread", started("a recorder"))
+    monkeypatch.setattr(context, "session", started("a zenoh session"))
+    monkeypatch.setattr(context, "ChildProcesses", started("child processes"))
+    monkeypatch.setattr(context, "RecorderThread", started("a recorder"))
 
 
 # ------------------------------------------------------------------ 1. concurrent runs
@@ -146,8 +147,8 @@ def test_a_second_run_on_the_same_folder_is_refused_unless_forced(tmp_path: Path
     first.wait_for_line("RMSE=", stream="stderr", timeout=90)  # stepping: the folder's lock is held
 
     with monkeypatch.context() as m:  # the refused run starts nothing
-        m.setattr(launcher, "session", lambda *a, **k: pytest.fail("the refused run opened a zenoh session"))
-        m.setattr(launcher, "AgentProcesses", lambda *a, **k: pytest.fail("the refused run started agents"))
+        m.setattr(context, "session", lambda *a, **k: pytest.fail("the refused run opened a zenoh session"))
+        m.setattr(context, "ChildProcesses", lambda *a, **k: pytest.fail("the refused run started agents"))
         refused = swarm(capsys, "sim", "--out", str(same), "--duration", SHORT, "--seed", "1")
     # exit status and message first; the one-line form is checked last, so the --force case runs either way
     assert refused.rc == 2 and "Traceback" not in refused.err, refused.err
@@ -371,7 +372,7 @@ def recordings(tmp_path_factory: pytest.TempPathFactory, module_procs) -> dict[s
 
     d = tmp_path_factory.mktemp("recordings")
     scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=float(SHORT))
-    launcher.launch(launcher.LaunchSettings(scenario=scn, out=d / "run", record=d / "run.mcap"), threading.Event())
+    launch_sim.launch(launch_sim.LaunchSettings(scenario=scn, out=d / "run", record=d / "run.mcap"), threading.Event())
     files = {"real": d / "run.mcap", "empty": d / "empty.mcap", "folder": d / "folder.mcap", "not-mcap": d / "notes.mcap", "truncated": d / "half.mcap"}
     files["empty"].write_bytes(b"")
     files["folder"].mkdir()
@@ -472,3 +473,42 @@ def test_replay_of_a_key_that_matches_nothing_exits_1(recordings: dict[str, Path
     assert "Traceback" not in res.err
     assert "replayed 0 messages" in res.out
     assert len(res.err_lines) == 1 and "nothing replayed" in res.err_lines[0] and "swarm/**/[" in res.err_lines[0], res.err
+
+
+# ------------------------------------------------------------------ the real-robot services' options
+
+
+@pytest.mark.parametrize(
+    "args, needle, flag_error",
+    [
+        (["--ids", "8=r1", "--heading-offset", "nan"], "--heading-offset: expected a finite number, got 'nan'", True),
+        (["--ids", "8=r1", "--heading-offset", "inf"], "--heading-offset: expected a finite number, got 'inf'", True),
+        (["--ids", "8=r1", "--origin", "nan,0"], "--origin: expected finite X,Y", True),
+        (["--ids", "8=r1,8=r2"], "id 8 is given twice (r1 and r2)", True),
+        (["--associate", "--initial", "r1=nan,0"], "--initial: expected finite X,Y", True),
+        (["--ids", "8=r1,11=r1"], "robot r1 has two tracker ids (8, 11)", False),
+        (["--associate", "--initial", "r1=0,0", "--initial", "r1=1,0"], "--initial r1 is given twice", False),
+        (["--ids", "8=r1", "--pixels-per-meter", "200"], "add --pixels", False),
+    ],
+)
+def test_the_tracker_refuses_impossible_options_before_it_connects(capsys, args: list[str], needle: str, flag_error: bool) -> None:  # type: ignore[no-untyped-def]
+    """Once accepted, --heading-offset nan made the first frame raise (a traceback, exit 1, no reconnect), and a
+    robot with two ids or an id given twice were silently kept half: every one is refused up front now."""
+    assert_refused(swarm(capsys, "tracker", "--swistrack", "127.0.0.1:9", *args), "tracker", needle, flag_error=flag_error)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--odom-rate", "1e-9", "--cmd-timeout", "1e9"], "cmd_timeout"),  # the deadman off, in effect
+        (["--cmd-timeout", "6"], "cmd_timeout"),  # a deadman longer than 5 s
+        (["--odom-rate", "2"], "odom_rate 2 Hz looks at the 0.5 s deadman less than twice within it"),
+        (["--odom-rate", "1000"], "odom_rate"),
+        (["--reply-timeout", "3"], "reply_timeout"),
+        (["--max-accel", "100"], "max_accel"),
+        (["--firmware3", "--units-per-mms", "144"], "--firmware3 or --units-per-mms"),
+    ],
+)
+def test_the_gateway_refuses_limits_that_would_leave_a_robot_unsafe(capsys, args: list[str], needle: str) -> None:  # type: ignore[no-untyped-def]
+    """`swarm gateway --odom-rate 1e-9 --cmd-timeout 1e9` was accepted: a deadman that never fires."""
+    assert_refused(swarm(capsys, "gateway", "--robot", "r0", "--khepera", "127.0.0.1:9", *args), "gateway", needle)

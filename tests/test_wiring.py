@@ -67,7 +67,7 @@ def test_condition_checker_uses_the_configured_law(rng: np.random.Generator) -> 
 def test_refilter_reproduces_a_formation_recording(tmp_path: Path) -> None:
     """refilter wires its agents as the live ones (formation distances included): the same commands, exactly."""
     from services.offline.refilter import load_recording, run_variant
-    from services.sim.launcher import LaunchSettings, launch
+    from services.launch.sim import LaunchSettings, launch
 
     scn = msgspec.structs.replace(PROFILES["square"], runs=1, duration=6.0)
     res = launch(LaunchSettings(scenario=scn, out=tmp_path, record=tmp_path / "square.mcap"), threading.Event())
@@ -80,16 +80,16 @@ def test_refilter_reproduces_a_formation_recording(tmp_path: Path) -> None:
 
 def test_a_sequence_number_far_ahead_is_a_jump_not_lost_messages() -> None:
     """A forged Tick with seq = 10**18 once made an agent count 7.5e20 lost messages."""
-    from agents.node import AgentNode
+    from agents.slot import AgentSlot
     from schemas.codec import CODECS
     from schemas.messages import Tick
 
-    node = AgentNode(None, AgentSettings.from_scenario(PROFILES["fig6b"], "r0", controller="basic"))  # type: ignore[arg-type]
+    slot = AgentSlot(AgentSettings.from_scenario(PROFILES["fig6b"], "r0", controller="basic"))
     key = "swarm/demo/clock"
     for seq in (0, 1, 3, 10**18, 4):
-        assert node._decode("clock", key, CODECS["clock"].encode(Tick(t=0.0, seq=seq, step=seq, dt=0.064))) is not None
-    assert node.stats["seq_gaps"] == 1  # 1 -> 3: one message lost
-    assert node.stats["seq_jumps"] == 1  # 3 -> 10**18: not 10**18 lost messages
+        assert slot.decode("clock", key, CODECS["clock"].encode(Tick(t=0.0, seq=seq, step=seq, dt=0.064))) is not None
+    assert slot.stats["seq_gaps"] == 1  # 1 -> 3: one message lost
+    assert slot.stats["seq_jumps"] == 1  # 3 -> 10**18: not 10**18 lost messages
 
 
 def test_recover_refuses_to_write_over_its_own_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -116,7 +116,7 @@ def test_the_launchers_agents_are_peers_of_a_small_swarm_and_clients_of_a_large_
     import pytest
 
     from services.config.scenario import PROFILES
-    from services.sim.launcher import PEER_AGENT_PROCESSES, LaunchSettings, agent_command, agent_mode_for
+    from services.launch.sim import PEER_AGENT_PROCESSES, LaunchSettings, agent_command, agent_mode_for
 
     s = LaunchSettings(scenario=PROFILES["fig6b"])
     assert agent_mode_for(s, 4) == "peer" and agent_mode_for(s, PEER_AGENT_PROCESSES) == "peer"

@@ -20,6 +20,8 @@ DEFAULT_DT = 0.064  # [s] the paper's simulation step (Sec. V-B)
 KHEPERA3_MAX_WHEEL_SPEED = 0.30
 KHEPERA3_AXLE = 0.0884
 KHEPERA3_DIAMETER = 0.12
+# [s] a robot whose latest twist is older than this stops (the simulator's real-time world and every gateway)
+DEADMAN_TIMEOUT = 0.5
 
 
 def euler_step(pose: NDArray, u: NDArray, omega: NDArray, dt: float) -> NDArray:
@@ -32,6 +34,21 @@ def euler_step(pose: NDArray, u: NDArray, omega: NDArray, dt: float) -> NDArray:
     out[..., 0] = x + u * np.cos(th) * dt
     out[..., 1] = y + u * np.sin(th) * dt
     out[..., 2] = wrap_angle(th + omega * dt)
+    return out
+
+
+def odometry_step(pose: NDArray | tuple[float, float, float], distance: NDArray | float, dtheta: NDArray | float) -> NDArray:
+    """Dead reckoning of one odometry interval: travel ``distance`` [m] along the midpoint heading
+    ``theta + dtheta / 2`` (second order in ``dtheta``), then turn ``dtheta`` [rad].
+
+    pose: (..., 3); distance, dtheta: (...) -> new pose (..., 3), heading wrapped to (-pi, pi].
+    """
+    p = np.asarray(pose, dtype=float)
+    mid = p[..., 2] + 0.5 * np.asarray(dtheta)
+    out = np.empty(np.broadcast_shapes(p.shape, np.shape(mid) + (3,)))
+    out[..., 0] = p[..., 0] + distance * np.cos(mid)
+    out[..., 1] = p[..., 1] + distance * np.sin(mid)
+    out[..., 2] = wrap_angle(p[..., 2] + dtheta)
     return out
 
 
@@ -75,6 +92,15 @@ class Saturation:
 
 
 KHEPERA3 = Saturation(mode="wheels", max_speed=KHEPERA3_MAX_WHEEL_SPEED, axle=KHEPERA3_AXLE)
+
+
+def wheel_speeds(u: float, omega: float, axle: float = KHEPERA3_AXLE, max_speed: float = KHEPERA3_MAX_WHEEL_SPEED) -> tuple[float, float]:
+    """(u [m/s], omega [rad/s]) -> a differential drive's (left, right) wheel speeds [m/s] u -/+ omega * axle / 2,
+    both scaled by one factor when a wheel would exceed ``max_speed`` [m/s] (the "wheels" :class:`Saturation`: the
+    curvature is kept)."""
+    su, sw = Saturation(mode="wheels", max_speed=max_speed, axle=axle).apply(u, omega)
+    half = 0.5 * axle * float(sw)
+    return float(su) - half, float(su) + half
 
 
 def separate(pose: NDArray, diameter: float) -> NDArray:

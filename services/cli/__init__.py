@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -18,6 +19,7 @@ from types import ModuleType
 from agents.presence import AlreadyRunning
 from services.config.paths import PathError
 from services.config.scenario import ScenarioError
+from services.config.settings import SettingsError
 from services.config.zenoh_config import ZenohSetupError
 from services.record.mcap_io import RecordingError
 
@@ -87,11 +89,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from services.config.runtime import EXIT_INCOMPLETE, PARENT_DEATH_SIGNAL, die_with_parent, parent_fd_from_env
+
+    fd = parent_fd_from_env()
+    orphaned = die_with_parent(fd)  # started by a launcher (swarm sim, swarm lab): end with it
     try:
-        return int(args.func(args))
-    except (CLIError, ScenarioError, ZenohSetupError, AlreadyRunning, PathError, RecordingError) as exc:
+        rc = int(args.func(args))
+        return EXIT_INCOMPLETE if orphaned() else rc
+    except (CLIError, ScenarioError, ZenohSetupError, AlreadyRunning, PathError, RecordingError, SettingsError) as exc:
         print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"swarm {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if fd is not None:  # the command is over: a launcher's death now has nothing left to stop
+            signal.signal(PARENT_DEATH_SIGNAL, signal.SIG_IGN)

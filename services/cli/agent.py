@@ -57,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from agents.node import AgentNode
     from agents.settings import AgentSettings
-    from services.config.runtime import EXIT_INCOMPLETE, die_with_parent, parent_fd_from_env, session, setup_logging, stop_on_signals
+    from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.scenario import Scenario, load_scenario
     from services.config.zenoh_config import options_from_args
 
@@ -86,7 +86,6 @@ def run(args: argparse.Namespace) -> int:
         for robot in robots
     ]
     stop = stop_on_signals()
-    orphaned = die_with_parent(stop, parent_fd_from_env())  # started by a launcher: end with it
     with session(options_from_args(args)) as sess:
         if len(settings) == 1:
             rc = AgentNode(sess, settings[0]).run(stop)
@@ -94,4 +93,4 @@ def run(args: argparse.Namespace) -> int:
             from agents.host import AgentHost
 
             rc = AgentHost(sess, settings).run(stop)
-    return EXIT_INCOMPLETE if orphaned() else rc
+    return rc

@@ -94,7 +94,19 @@ def key_expression(text: str) -> str:
 # --- endpoints, identities and places: the real-robot commands' argument types
 
 
-def endpoint(text: str) -> tuple[str, int]:
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (``nan`` and ``inf`` are refused here, not in the middle of a run)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def endpoint(text: str) -> str:
+    """An argparse type: ``HOST:PORT`` (returned as given: a settings field)."""
     host, sep, port = text.rpartition(":")
     try:
         number = int(port)
@@ -102,19 +114,23 @@ def endpoint(text: str) -> tuple[str, int]:
         number = -1
     if not sep or not host or not 0 < number < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host, number
+    return text
 
 
 def id_map(text: str) -> dict[int, str]:
+    """An argparse type: ``ID=ROBOT,...`` (integer ids, robot names); an id given twice is refused."""
     out: dict[int, str] = {}
     for item in text.split(","):
         key, sep, robot = item.strip().partition("=")
         try:
-            out[int(key)] = robot
+            number = int(key)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}") from None
         if not sep or not robot:
             raise argparse.ArgumentTypeError(f"expected ID=ROBOT pairs like 8=r1,11=r2, got {item!r}")
+        if number in out:
+            raise argparse.ArgumentTypeError(f"id {number} is given twice ({out[number]} and {robot}): one robot per id")
+        out[number] = robot_name(robot)
     return out
 
 
@@ -123,6 +139,8 @@ def xy(text: str) -> tuple[float, float]:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y in metres, got {text!r}")
     return x, y
 
 
@@ -130,7 +148,17 @@ def robot_at(text: str) -> tuple[str, tuple[float, float]]:
     robot, sep, pos = text.partition("=")
     if not sep or not robot:
         raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y, got {text!r}")
-    return robot, xy(pos)
+    return robot_name(robot), xy(pos)
+
+
+def unique_robots(pairs: list[tuple[str, V]], flag: str) -> dict[str, V]:
+    """The ``ROBOT=...`` values of a repeated flag as a dict; CLIError when a robot is given twice."""
+    out: dict[str, V] = {}
+    for robot, value in pairs:
+        if robot in out:
+            raise CLIError(f"{flag} {robot} is given twice: once per robot")
+        out[robot] = value
+    return out
 
 
 def pose3(text: str) -> tuple[float, float, float]:
@@ -138,6 +166,8 @@ def pose3(text: str) -> tuple[float, float, float]:
         x, y, th = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y,THETA, got {text!r}") from None
+    if not all(np.isfinite(v) for v in (x, y, th)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y,THETA, got {text!r}")
     return x, y, th
 
 
@@ -146,6 +176,38 @@ def robot_pose(text: str) -> tuple[str, tuple[float, float, float]]:
     if not sep or not robot:
         raise argparse.ArgumentTypeError(f"expected ROBOT=X,Y,THETA, got {text!r}")
     return robot_name(robot), pose3(pose)
+
+
+def add_settings_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--settings FILE.toml``: the service's settings whole (what a launcher hands its child); flags override it."""
+    p.add_argument("--settings", metavar="FILE.toml", help=f"{what}'s settings as a TOML file (every field; the flags given override it)")
+
+
+def settings_from_args(cls: type[V], args: argparse.Namespace, names: dict[str, str] | list[str], **fixed: object) -> V:
+    """``cls`` from ``--settings FILE`` (if given), then every flag in ``names`` that was given (not None: flags
+    default to None and their help shows the settings' default), then ``fixed``; validated as one whole
+    (:func:`services.config.settings.convert`). ``names``: field names, or flag dest -> field name."""
+    from services.config.settings import SettingsError, convert, load_raw
+
+    data: dict[str, object] = load_raw(args.settings) if getattr(args, "settings", None) else {}
+    pairs = names.items() if isinstance(names, dict) else ((n, n) for n in names)
+    for dest, field in pairs:
+        value = getattr(args, dest, None)
+        if value is not None:
+            data[field] = value
+    data.update(fixed)
+    try:
+        return convert(data, cls, "command line" if not getattr(args, "settings", None) else f"{args.settings} and the command line")  # type: ignore[arg-type]
+    except SettingsError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def help_default(cls: type, name: str, unit: str = "") -> str:
+    """``(default X UNIT)`` for a help text, from the settings class's own default."""
+    from services.config.settings import default
+
+    v = default(cls, name)
+    return f"(default {v:g}{' ' + unit if unit else ''})" if isinstance(v, float) else f"(default {v}{' ' + unit if unit else ''})"
 
 
 def add_swarm_argument(p: argparse.ArgumentParser, default: str | None = "demo", help: str | None = None) -> None:

@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from services.config.runtime import setup_logging, stop_on_signals
-    from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
+    from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 
     from .common import CLIError
 

@@ -4,7 +4,19 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_log_level, id_map, nonneg_float, nonneg_int, positive_float, robot_pose
+from .common import (
+    CLIError,
+    add_log_level,
+    add_settings_argument,
+    help_default,
+    id_map,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    robot_pose,
+    settings_from_args,
+    unique_robots,
+)
 
 NAME = "fake-lab"
 HELP = "a lab on one machine: fake Khepera III endpoints and a fake SwisTrack streaming their true poses"
@@ -36,26 +48,28 @@ def _hide(text: str) -> tuple[str, tuple[float, float]]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from services.real.nmea import LAYOUTS
+    from services.real.fakes.lab import FakeLabSettings as F
+    from services.real.protocols.swistrack import LAYOUTS
 
-    p.add_argument("--robots", type=_robots, required=True, metavar="R0,R1,...", help="the fake robots' names")
-    p.add_argument("--host", default="127.0.0.1", help="address every endpoint listens on (default 127.0.0.1)")
-    p.add_argument("--swistrack-port", type=nonneg_int, default=3000, help="the SwisTrack server's port; 0 picks a free one (default 3000)")
+    p.add_argument("--robots", type=_robots, metavar="R0,R1,...", help="the fake robots' names (required unless --settings gives them)")
+    p.add_argument("--host", help=f"address every endpoint listens on {help_default(F, 'host')}")
+    p.add_argument("--swistrack-port", type=nonneg_int, help=f"the SwisTrack server's port; 0 picks a free one {help_default(F, 'swistrack_port')}")
     p.add_argument("--khepera-port-base", type=nonneg_int, default=4000,
                    help="robot i's Khepera endpoint listens on this + i; 0 picks free ports (default 4000)")  # fmt: skip
     p.add_argument("--pose", type=robot_pose, action="append", default=[], metavar="ROBOT=X,Y,THETA",
-                   help="a robot's true starting pose [m, m, rad] (repeatable; others: random in --arena from --seed)")  # fmt: skip
-    p.add_argument("--ids", type=id_map, default={}, metavar="ID=ROBOT,...", help="tracker ids the camera reports (others: -1 blobs)")
-    p.add_argument("--layout", choices=LAYOUTS, default="2011", help="$PARTICLE field layout (default 2011)")
-    p.add_argument("--units", choices=("m", "mm"), default="m", help="units of the world coordinates (default m)")
-    p.add_argument("--pixels-per-meter", type=positive_float, default=200.0, help="image scale (default 200)")
-    p.add_argument("--camera-noise", type=nonneg_float, default=0.005, help="standard deviation of each tracked coordinate [m] (default 0.005)")
-    p.add_argument("--heading-noise", type=nonneg_float, default=0.02, help="standard deviation of the tracked heading [rad] (default 0.02)")
-    p.add_argument("--rate", type=positive_float, default=30.0, help="tracking steps per second (default 30, as SwisTrack)")
-    p.add_argument("--arena", type=positive_float, default=3.0, help="side of the square of random starting poses [m] (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the starting poses and the camera noise (default 0)")
+                   help="a robot's true starting pose [m, m, rad] (once per robot; others: random in --arena from --seed)")  # fmt: skip
+    p.add_argument("--ids", type=id_map, metavar="ID=ROBOT,...", help="tracker ids the camera reports (others: -1 blobs)")
+    p.add_argument("--layout", choices=LAYOUTS, help="$PARTICLE field layout (default 2011)")
+    p.add_argument("--units", choices=("m", "mm"), help="units of the world coordinates (default m)")
+    p.add_argument("--pixels-per-meter", type=positive_float, help=f"image scale {help_default(F, 'pixels_per_meter')}")
+    p.add_argument("--camera-noise", type=nonneg_float, help=f"standard deviation of each tracked coordinate [m] {help_default(F, 'camera_noise')}")
+    p.add_argument("--heading-noise", type=nonneg_float, help=f"standard deviation of the tracked heading [rad] {help_default(F, 'heading_noise')}")
+    p.add_argument("--rate", type=positive_float, help=f"tracking steps per second {help_default(F, 'rate')}, as SwisTrack")
+    p.add_argument("--arena", type=positive_float, help=f"side of the square of random starting poses [m] {help_default(F, 'arena')}")
+    p.add_argument("--seed", type=nonneg_int, help=f"seed of the starting poses and the camera noise {help_default(F, 'seed')}")
     p.add_argument("--hide", type=_hide, action="append", default=[], metavar="ROBOT=FROM,SECONDS",
                    help="the camera loses ROBOT from FROM s after its first client connected, for SECONDS (repeatable)")  # fmt: skip
+    add_settings_argument(p, "the fake lab")
     add_log_level(p, "info")
 
 
@@ -63,41 +77,30 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from services.config.runtime import setup_logging, stop_on_signals
-    from services.real.fake_lab import FakeLab, FakeLabSettings
-
-    from .common import CLIError
+    from services.real.fakes.lab import FakeLab, FakeLabSettings
 
     setup_logging(args.log_level)
-    base = args.khepera_port_base
-    if base and base + len(args.robots) - 1 > 65535:
-        raise CLIError(f"--khepera-port-base {base}: {len(args.robots)} robots need ports up to {base + len(args.robots) - 1}")
-    try:
-        settings = FakeLabSettings(
-            robots=args.robots,
-            poses=dict(args.pose),
-            host=args.host,
-            swistrack_port=args.swistrack_port,
-            khepera_ports={r: base + i if base else 0 for i, r in enumerate(args.robots)},
-            ids={robot: i for i, robot in args.ids.items()},
-            layout=args.layout,
-            units=args.units,
-            pixels_per_meter=args.pixels_per_meter,
-            camera_noise=args.camera_noise,
-            heading_noise=args.heading_noise,
-            rate=args.rate,
-            arena=args.arena,
-            seed=args.seed,
-            hide=dict(args.hide),
-        )
-    except ValueError as exc:
-        raise CLIError(str(exc)) from None
+    fixed: dict[str, object] = {}
+    if args.robots is not None:
+        base = args.khepera_port_base
+        if base and base + len(args.robots) - 1 > 65535:
+            raise CLIError(f"--khepera-port-base {base}: {len(args.robots)} robots need ports up to {base + len(args.robots) - 1}")
+        fixed["khepera_ports"] = {r: base + i if base else 0 for i, r in enumerate(args.robots)}
+    if args.ids is not None:
+        fixed["ids"] = {robot: i for i, robot in args.ids.items()}
+    if args.pose:
+        fixed["poses"] = unique_robots(args.pose, "--pose")
+    if args.hide:
+        fixed["hide"] = unique_robots(args.hide, "--hide")
+    names = ["robots", "host", "swistrack_port", "layout", "units", "pixels_per_meter", "camera_noise", "heading_noise", "rate", "arena", "seed"]
+    settings = settings_from_args(FakeLabSettings, args, names, **fixed)
     stop = stop_on_signals()
     try:
-        with FakeLab(settings, np.random.default_rng(args.seed)) as lab:
+        with FakeLab(settings, np.random.default_rng(settings.seed)) as lab:
             for part, where in lab.endpoints().items():
                 label = "swistrack" if part == "swistrack" else f"khepera {part}"
                 print(f"fake-lab: {label} on {where}", flush=True)
             lab.serve(stop)
     except OSError as exc:
-        raise CLIError(f"fake lab on {args.host}: {exc.strerror or exc}") from None
+        raise CLIError(f"fake lab on {settings.host}: {exc.strerror or exc}") from None
     return 0

@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from services.config.paths import readable_file
     from services.config.runtime import setup_logging, stop_on_signals
-    from services.real.fake_swistrack import FakeSwisTrack, FakeSwisTrackSettings
+    from services.real.fakes.swistrack import FakeSwisTrack, FakeSwisTrackSettings
 
     from .common import CLIError
 

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.config.lab import load_lab
     from services.config.runtime import EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, setup_logging, stop_on_signals
-    from services.real.lab import LabSettings, check_settings, report, run_lab
+    from services.launch.lab import LabSettings, check_settings, report, run_lab
 
     from .common import CLIError
 

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_log_level, add_scenario_arguments, add_swarm_argument, nonneg_float, positive_float, resolve_scenario
+from .common import (
+    add_log_level,
+    add_scenario_arguments,
+    add_settings_argument,
+    add_swarm_argument,
+    help_default,
+    nonneg_float,
+    positive_float,
+    resolve_scenario,
+    settings_from_args,
+)
 
 NAME = "sense"
 HELP = "virtual range-and-bearing sensing: every robot's pose in, each robot's obs out (the scenario's noise)"
@@ -27,10 +37,13 @@ def _robots(text: str) -> list[str]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from services.config.zenoh_config import add_zenoh_arguments
+    from services.sim.sensing import SenseOptions
 
     add_scenario_arguments(p)
     p.add_argument("--robots", type=_robots, help="the robots, comma-separated (default: the scenario's r0..rN-1, on its graph; others: complete)")
-    p.add_argument("--max-pose-age", type=positive_float, default=0.3, help="no reading from a pose older than this [s] (default 0.3)")
+    p.add_argument("--max-pose-age", type=positive_float, help=f"no reading from a pose older than this [s] {help_default(SenseOptions, 'max_pose_age')}")
+    p.add_argument("--status-every", type=positive_float, help=f"log the counters every S seconds {help_default(SenseOptions, 'status_every')}")
+    add_settings_argument(p, "swarm sense")
     p.add_argument("--drop-prob", type=nonneg_float, help="probability that a due reading is lost (default: the scenario's)")
     p.add_argument("--seed", type=int, help="seed of the sensing stream (default: the scenario's)")
     add_swarm_argument(p)
@@ -43,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
-    from services.sim.sensing import SensingService, SensingSettings
+    from services.sim.sensing import SenseOptions, SensingService, SensingSettings
 
     from .common import CLIError
 
@@ -67,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         obs_rate=w.obs_rate,
         max_range=float("inf") if w.max_range is None else w.max_range,
         drop_prob=w.drop_prob if args.drop_prob is None else args.drop_prob,
-        max_pose_age=args.max_pose_age,
+        options=settings_from_args(SenseOptions, args, ["max_pose_age", "status_every"]),
         swarm=args.swarm,
         seed=scn.seed if args.seed is None else args.seed,
     )

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from agents.core.world import pairwise_rmse
     from services.config.runtime import EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, setup_logging, stop_on_signals
     from services.config.scenario import PROFILES, load_scenario
-    from services.sim.launcher import LaunchSettings, check_settings, fresh_swarm_name, launch, report
+    from services.launch.sim import LaunchSettings, check_settings, fresh_swarm_name, launch, report
 
     setup_logging(args.log_level)
     scn = load_scenario(args.scenario) if args.scenario else PROFILES["fig6b"]

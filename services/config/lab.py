@@ -15,14 +15,21 @@ From the lab two scenarios are derived (one home for what a run is: :class:`~ser
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
 from agents.core.agent_step import CONTROLLERS
-from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED
+from agents.core.kinematics import DEFAULT_DT
 from schemas.keys import check_name
 from services.config.scenario import MAX_STEPS, AgentSection, NoiseSection, Scenario, ScenarioError, WorldSection, encode_toml
+from services.config.settings import SettingsError, convert, default
+from services.real.fakes.lab import FakeLabSettings, FakeOptions
+from services.real.gateways.khepera import GatewaySettings, KheperaOptions
+from services.real.gateways.rab_board import BoardSettings
+from services.real.protocols.khepera import UNITS_PER_MMS_FIRMWARE3
+from services.real.trackers.swistrack import TrackerOptions, TrackerSettings
+from services.sim.sensing import SenseOptions
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
@@ -51,52 +58,23 @@ class RobotEntry(_Base):
     tracker_id: int | None = None
     # sim: the starting pose; real: where it stands at the start (association's first guess, the fake lab's truth)
     pose: tuple[float, float, float] | None = None
-    firmware3: bool = False  # real: firmware >= 3.0 motor units
+    firmware3: bool = False  # real: firmware >= 3.0 motor units (units_per_mms 218.72)
+    # real: this robot's gateway options over the lab's [gateway] (e.g. { left_sign = -1 }): any KheperaOptions key
+    gateway: dict[str, Any] = msgspec.field(default_factory=dict)
+    # real: its range-and-bearing board, { endpoint = "HOST:PORT", ids = { 3 = "r1" } }: the gateway publishes its obs
+    rab: BoardSettings | None = None
 
 
-class TrackerSection(_Base):
-    """``swarm tracker``'s options: the SwisTrack server, its layout, units and frames."""
+class SensingSection(SenseOptions, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """``swarm sense``: its own options (:class:`SenseOptions`) and the scenario's observation model for it."""
 
-    swistrack: str = "127.0.0.1:3000"
-    layout: Literal["2011", "2022"] = "2011"
-    units: Literal["m", "mm"] = "m"
-    pixels_per_meter: Positive | None = None  # use image coordinates
-    heading_offset: float = 0.0
-    heading_sign: Literal[1, -1] = 1
-    origin: tuple[float, float] = (0.0, 0.0)
-    associate: bool = False
-    gate: Positive = 0.2
-    lost_after: Annotated[int, msgspec.Meta(ge=1)] = 30
-
-
-class SensingSection(_Base):
-    """``swarm sense``: virtual range-and-bearing readings from the poses."""
-
-    obs_rate: Positive = 0.5  # [Hz] per pair
+    obs_rate: Positive = default(WorldSection, "obs_rate")  # [Hz] per pair
     max_range: Positive | None = None  # [m]
     drop_prob: Probability = 0.0
-    max_pose_age: Positive = 0.3  # [s]
     graph: Literal["complete", "range"] = "complete"
 
-
-class GatewaySection(_Base):
-    """``swarm gateway``'s options, the same for every real robot."""
-
-    axle: Positive = KHEPERA3_AXLE
-    max_speed: Positive = KHEPERA3_MAX_WHEEL_SPEED
-    max_accel: Positive = 1.0
-    cmd_timeout: Positive = 0.5
-    odom_rate: Positive = 20.0
-
-
-class FakeSection(_Base):
-    """``swarm lab --fake``: the fake lab's camera."""
-
-    camera_noise: NonNegative = 0.005  # [m]
-    heading_noise: NonNegative = 0.02  # [rad]
-    rate: Positive = 30.0  # [Hz]
-    # robot -> [from, seconds] after the tracker connected: the camera loses that robot (tests of stop-and-go)
-    hide: dict[str, tuple[NonNegative, Positive]] = msgspec.field(default_factory=dict)
+    def options(self) -> SenseOptions:
+        return SenseOptions(max_pose_age=self.max_pose_age, period=self.period, status_every=self.status_every)
 
 
 class Lab(_Base):
@@ -109,12 +87,12 @@ class Lab(_Base):
     dt: Positive = DEFAULT_DT  # [s] the agents' and the simulator's period
     arena: Positive = 3.0  # [m] for plots
     robots: list[RobotEntry] = msgspec.field(default_factory=list)
-    tracker: TrackerSection = msgspec.field(default_factory=TrackerSection)
+    tracker: TrackerOptions = msgspec.field(default_factory=TrackerOptions)
     sensing: SensingSection = msgspec.field(default_factory=SensingSection)
     noise: NoiseSection = msgspec.field(default_factory=lambda: NoiseSection(sigma_range=0.15, sigma_bearing=0.14))
     agent: AgentSection = msgspec.field(default_factory=AgentSection)
-    gateway: GatewaySection = msgspec.field(default_factory=GatewaySection)
-    fake: FakeSection = msgspec.field(default_factory=FakeSection)
+    gateway: KheperaOptions = msgspec.field(default_factory=KheperaOptions)
+    fake: FakeOptions = msgspec.field(default_factory=FakeOptions)
 
     def names(self) -> list[str]:
         return [r.name for r in self.robots]
@@ -170,6 +148,47 @@ class Lab(_Base):
             return None
         return self._scenario(self._world(sim, poses=True, graph="complete"), None)
 
+    # --- each child's settings, whole (a launcher writes them into files: never flags rendered from them)
+
+    def tracker_settings(self) -> TrackerSettings:
+        """``swarm tracker``'s: the ``[tracker]`` section, the swarm, and the real robots' ids (or, with
+        ``associate``, their starting positions)."""
+        t = self.tracker
+        real = self.real()
+        ids = {} if t.associate else {r.tracker_id: r.name for r in real if r.tracker_id is not None}
+        initial = {r.name: (r.pose[0], r.pose[1]) for r in real if r.pose is not None} if t.associate else {}
+        return convert({**msgspec.structs.asdict(t), "swarm": self.swarm, "ids": ids, "initial": initial}, TrackerSettings, "tracker")
+
+    def gateway_settings(self, robot: RobotEntry) -> GatewaySettings:
+        """Real robot ``robot``'s ``swarm gateway``: the ``[gateway]`` section, the robot's own ``gateway`` table over
+        it (``firmware3``: 218.72 motor units per mm/s), its endpoint, its board."""
+        options: dict[str, Any] = {**msgspec.to_builtins(self.gateway), **robot.gateway}
+        if robot.firmware3:
+            options["units_per_mms"] = UNITS_PER_MMS_FIRMWARE3
+        rab = None if robot.rab is None else msgspec.to_builtins(robot.rab)
+        return convert({**options, "robot": robot.name, "khepera": robot.khepera, "swarm": self.swarm, "rab": rab}, GatewaySettings, robot.name)
+
+    def fake_settings(self, host: str, swistrack_port: int, khepera_base: int) -> FakeLabSettings:
+        """``swarm fake-lab``'s for the dry run: the real robots at their poses and consecutive Khepera ports, the
+        camera in the tracker's layout, units and image scale, the ``[fake]`` section."""
+        t, real = self.tracker, self.real()
+        data: dict[str, Any] = {
+            **msgspec.to_builtins(self.fake),
+            "robots": [r.name for r in real],
+            "poses": {r.name: list(r.pose) for r in real if r.pose is not None},
+            "host": host,
+            "swistrack_port": swistrack_port,
+            "khepera_ports": {r.name: khepera_base + i for i, r in enumerate(real)},
+            "ids": {} if t.associate else {r.name: r.tracker_id for r in real if r.tracker_id is not None},
+            "layout": t.layout,
+            "units": t.units,
+            "arena": self.arena,
+            "seed": self.seed,
+        }
+        if t.pixels_per_meter is not None:
+            data["pixels_per_meter"] = t.pixels_per_meter
+        return convert(data, FakeLabSettings, "fake")
+
 
 def _check(lab: Lab, origin: str) -> Lab:
     def fail(key: str, why: str) -> LabError:
@@ -195,8 +214,8 @@ def _check(lab: Lab, origin: str) -> Lab:
         if r.kind == "sim":
             if r.pose is None:
                 raise fail(f"{key}.pose", f"simulated robot {r.name} needs its starting pose [x, y, theta]")
-            if r.khepera is not None or r.tracker_id is not None:
-                raise fail(key, f"simulated robot {r.name} has no khepera endpoint or tracker id")
+            if r.khepera is not None or r.tracker_id is not None or r.gateway or r.rab is not None or r.firmware3:
+                raise fail(key, f"simulated robot {r.name} has no khepera endpoint, tracker id, gateway or board")
             continue
         if r.khepera is None:
             raise fail(f"{key}.khepera", f"real robot {r.name} needs its Khepera endpoint HOST:PORT")
@@ -219,6 +238,17 @@ def _check(lab: Lab, origin: str) -> Lab:
         if missing:
             raise fail("sensing.graph", f"a range graph is fixed from the starting poses: give the pose of {', '.join(missing)}")
     parse_endpoint(lab.tracker.swistrack, f"{origin}: tracker.swistrack")
+    try:  # what the children will be given, refused now with the key named
+        if lab.real():
+            lab.tracker_settings()
+        for i, r in enumerate(lab.robots):
+            if r.kind == "real":
+                try:
+                    lab.gateway_settings(r)
+                except SettingsError as exc:
+                    raise fail(f"robots[{i}].gateway", str(exc).split(": ", 1)[1]) from None
+    except SettingsError as exc:
+        raise LabError(f"{origin}: {exc}") from None
     for name in lab.fake.hide:
         if name not in [r.name for r in lab.real()]:
             raise fail("fake.hide", f"{name!r} is not a real robot of the lab: the camera sees only those")

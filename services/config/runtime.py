@@ -43,8 +43,27 @@ def setup_logging(level: str = "info") -> None:
 SIGNAL_POLL = 0.2  # [s] how often a wait that a signal must end looks again
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)  # Ctrl-C, kill, a dropped SSH session, Ctrl-\\
+_STOPS: list[threading.Event] = []  # every stop_on_signals() event of this process
+_SIGNALS: queue.SimpleQueue[int] = queue.SimpleQueue()  # what the signal handlers hand to the watcher thread
+_watcher: threading.Thread | None = None
+
+
+def _watch_signals() -> None:
+    while True:
+        _SIGNALS.get()
+        for stop in list(_STOPS):
+            stop.set()
+
+
+def _hand_over(signum: int, frame: object) -> None:
+    _SIGNALS.put(signum)  # SimpleQueue.put is safe in a signal handler; Event.set is not (see stop_on_signals)
+
+
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM; the loops end themselves cleanly when they see it.
+    """An event set by SIGINT, SIGTERM, SIGHUP (what a dropped SSH session sends) or SIGQUIT, or by the
+    launcher's death (:func:`die_with_parent`); the loops end themselves cleanly when they see it (a
+    gateway's last command is zero speeds whichever it was).
 
     The handler does not set the event itself: Python runs a signal handler in the main thread
     between two bytecodes, possibly *inside* ``Event.wait``, which holds the event's lock there, so
@@ -57,19 +76,14 @@ def stop_on_signals() -> threading.Event:
     a Zenoh thread; CPython then runs the handler only once the main thread executes bytecode
     again, which an untimed wait on a lock never does.
     """
+    global _watcher
     stop = threading.Event()
-    signals: queue.SimpleQueue[int] = queue.SimpleQueue()
-
-    def handler(signum: int, frame: object) -> None:
-        signals.put(signum)
-
-    def watch() -> None:
-        signals.get()
-        stop.set()
-
-    threading.Thread(target=watch, name="signals", daemon=True).start()
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    _STOPS.append(stop)
+    if _watcher is None:
+        _watcher = threading.Thread(target=_watch_signals, name="signals", daemon=True)
+        _watcher.start()
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _hand_over)
     return stop
 
 
@@ -117,52 +131,60 @@ def lifeline() -> tuple[int, int]:
     return r, w
 
 
-def die_with_parent(stop: threading.Event, fd: int | None = None) -> Callable[[], bool]:
-    """Make this process stop when the process that started it dies; returns ``orphaned()``, true once it has.
+PARENT_DEATH_SIGNAL = signal.SIGUSR2  # ours alone: not a SIGTERM that a user or an orchestrator may also send
 
-    Linux: ``PR_SET_PDEATHSIG`` sends SIGTERM, which sets ``stop`` through :func:`stop_on_signals`'s
-    handler. Everywhere: with ``fd`` (the read end of the launcher's :func:`lifeline`), a thread waits
-    for end-of-file on it and sets ``stop``. Either way the process ends as on SIGTERM: cleanly, and
-    ``orphaned()`` tells the command to exit 1 (a launcher that vanished is a fault, not a request).
-    Without ``fd`` the process was not started by a launcher: nothing is armed.
+
+def die_with_parent(fd: int | None) -> Callable[[], bool]:
+    """Make this process stop when the launcher that started it dies; returns ``orphaned()``, true once it has.
+
+    ``fd``: the read end of the launcher's :func:`lifeline` (None: not started by a launcher, e.g. a robot's
+    start script or a shell; nothing is armed). Linux: ``PR_SET_PDEATHSIG`` has the kernel send this process
+    :data:`PARENT_DEATH_SIGNAL` when the launcher's thread that started it ends (once per exiting thread of a
+    multithreaded launcher: the handler takes the first and ignores the rest). Everywhere: a thread waits
+    for end-of-file on the lifeline (which also covers a launcher that died before the ``prctl``) and sends
+    this process that signal. Its handler sets every :func:`stop_on_signals` event (the command ends as on
+    SIGTERM: cleanly, a gateway's wheels at zero), or ends a command that has not started yet, and
+    ``orphaned()`` tells :func:`services.cli.main` to exit 1 (a launcher that vanished is a fault).
     """
-    parent = os.getppid()
+    if fd is None:
+        return lambda: False
     lost = threading.Event()
 
-    def orphaned() -> bool:
-        return lost.is_set() or (fd is not None and os.getppid() != parent)
+    def on_parent_death(signum: int, frame: object) -> None:
+        signal.signal(PARENT_DEATH_SIGNAL, signal.SIG_IGN)  # the first is enough; a later one must not end the interpreter
+        first = not lost.is_set()
+        lost.set()
+        if first:
+            os.write(2, b"swarm: the launcher that started this process is gone: stopping\n")  # no logging in a handler
+        if _STOPS:
+            _SIGNALS.put(signum)
+        else:  # the command has not started its loop: nothing to stop cleanly
+            raise SystemExit(EXIT_INCOMPLETE)
 
-    if fd is None:
-        # not started by a launcher (a robot's start script, a shell): it lives on its own
-        return orphaned
-
+    signal.signal(PARENT_DEATH_SIGNAL, on_parent_death)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+            libc.prctl(1, int(PARENT_DEATH_SIGNAL), 0, 0, 0)  # PR_SET_PDEATHSIG
         except (OSError, AttributeError):
             pass
-        if os.getppid() != parent:  # the launcher died before the call: no signal will come
-            stop.set()
-    if fd is not None:
 
-        def watch() -> None:
-            try:
-                while os.read(fd, 64):
-                    pass
-            except OSError:
+    def watch() -> None:
+        try:
+            while os.read(fd, 64):
                 pass
-            log.error("the launcher that started this process is gone: stopping")
-            lost.set()
-            stop.set()
+        except OSError:
+            pass
+        os.kill(os.getpid(), PARENT_DEATH_SIGNAL)
 
-        threading.Thread(target=watch, name="lifeline", daemon=True).start()
-    return orphaned
+    threading.Thread(target=watch, name="lifeline", daemon=True).start()
+    return lost.is_set
 
 
 def parent_fd_from_env() -> int | None:
-    """The lifeline's read end given by a launcher in ``SWARM_PARENT_FD``, if any (and still open)."""
-    text = os.environ.get(PARENT_FD_ENV)
+    """The lifeline's read end given by a launcher in ``SWARM_PARENT_FD``, if any (and still open). The variable
+    is taken out of this process's environment: a process this one starts did not get the descriptor."""
+    text = os.environ.pop(PARENT_FD_ENV, None)
     if not text:
         return None
     try:

@@ -305,7 +305,7 @@ def encode_toml(obj: msgspec.Struct) -> str:
             return [drop_none(x) for x in v]
         return v
 
-    return tomli_w.dumps(drop_none(msgspec.to_builtins(obj)))  # type: ignore[arg-type]
+    return tomli_w.dumps(drop_none(msgspec.to_builtins(obj, str_keys=True)))  # type: ignore[arg-type]  # TOML keys are text: 8 = "r0"
 
 
 # The paper's experiments (PAPER.md). Fig. 6: kinematic simulator, 4 robots, 3 x 3 m, 0.5 Hz, 60 s.

@@ -17,31 +17,45 @@ import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from typing import Annotated
 
+import msgspec
 import numpy as np
 import zenoh
 
 from agents.core.range_bearing import RangeBearingNoise, range_bearing
-from schemas.codec import CODECS, Rejections
+from schemas.codec import CODECS, Publication, Rejections
 from schemas.keys import Keys
-from schemas.messages import Pose, RangeBearing, Reading
+from schemas.messages import Pose, Reading
+from services.config.scenario import WorldSection
+from services.config.settings import Seconds, Settings, default
 
 log = logging.getLogger("swarm.sense")
 COUNTERS = ("poses", "readings", "out_of_range", "dropped", "stale_poses", "messages")
 
 
+class SenseOptions(Settings, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """``swarm sense``'s own options (the rest is the scenario's): no reading from a pose older than
+    ``max_pose_age`` [s]; due readings looked for every ``period`` [s]; counters every ``status_every`` [s]."""
+
+    max_pose_age: Annotated[float, msgspec.Meta(gt=0, le=60.0)] = 0.3
+    period: Annotated[float, msgspec.Meta(gt=0, le=1.0)] = 0.02
+    status_every: Seconds = 10.0
+
+
 @dataclass
 class SensingSettings:
+    """What :class:`VirtualSensing` runs on: the robots, the graph (observer -> the robots it observes), the
+    noise model, the observation rate [Hz] per pair, the maximum range [m], the drop probability, and the options."""
+
     robots: list[str]
-    neighbors: dict[str, list[str]]  # observer -> the robots it observes (the graph)
+    neighbors: dict[str, list[str]]
     noise: RangeBearingNoise
-    obs_rate: float = 0.5  # [Hz] per pair
-    max_range: float = float("inf")  # [m]
+    obs_rate: float = default(WorldSection, "obs_rate")
+    max_range: float = float("inf")
     drop_prob: float = 0.0
-    max_pose_age: float = 0.3  # [s]
+    options: SenseOptions = SenseOptions()
     swarm: str = "demo"
-    period: float = 0.02  # [s] how often the service looks for due readings
-    status_every: float = 10.0  # [s]
     seed: int = 0
 
 
@@ -70,7 +84,7 @@ class VirtualSensing:
         for pair in due:
             self.due[pair] += period * max(1.0, np.ceil((now - self.due[pair]) / period))  # no burst after a pause
             a, b = self.poses.get(pair[0]), self.poses.get(pair[1])
-            if a is None or b is None or now - a[3] > self.s.max_pose_age or now - b[3] > self.s.max_pose_age:
+            if a is None or b is None or now - a[3] > self.s.options.max_pose_age or now - b[3] > self.s.options.max_pose_age:
                 self.stats["stale_poses"] += 1
                 continue
             fresh.append((pair, a, b))
@@ -120,23 +134,23 @@ class SensingService:
                 with lock:
                     core.update(robot, pose.x, pose.y, pose.theta, time.time())
 
-        seq: dict[str, int] = {}
         with ExitStack() as stack:
-            pubs = {r: stack.enter_context(self.session.declare_publisher(keys.obs(r), congestion_control=zenoh.CongestionControl.BLOCK)) for r in self.s.robots}
+            pubs = {
+                r: Publication("obs", stack.enter_context(self.session.declare_publisher(keys.obs(r), congestion_control=zenoh.CongestionControl.BLOCK)).put)
+                for r in self.s.robots
+            }
             stack.enter_context(self.session.declare_subscriber(keys.every("pose"), on_pose))
-            stack.enter_context(self.session.liveliness().declare_token(keys.alive("world", "sense")))  # for swarm status
-            next_status = time.monotonic() + self.s.status_every
-            while not stop.wait(self.s.period):
+            stack.enter_context(self.session.liveliness().declare_token(keys.world("sense")))  # for swarm status
+            next_status = time.monotonic() + self.s.options.status_every
+            while not stop.wait(self.s.options.period):
                 now = time.time()
                 with lock:
                     due = core.readings(now)
                 for robot, readings in due.items():
-                    n = seq.get(robot, 0)
-                    seq[robot] = n + 1
-                    pubs[robot].put(CODECS["obs"].encode(RangeBearing(robot=robot, t=now, seq=n, readings=readings)))
+                    pubs[robot].send(robot=robot, t=now, readings=readings)
                     core.stats["messages"] += 1
                 if time.monotonic() >= next_status:
-                    next_status = time.monotonic() + self.s.status_every
+                    next_status = time.monotonic() + self.s.options.status_every
                     log.info("sense status: %s", core.stats)
         counters = {**core.stats, "rejected_poses": self.rejections.total}
         log.info("sense final: %s", counters)

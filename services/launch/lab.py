@@ -13,18 +13,20 @@ Faults end honestly: a process that exits during the run, or a robot never seen 
 ``start_timeout``, ends the run and makes it incomplete (``swarm lab`` exits 1). Every process's
 output goes to ``<out>/logs/<process>.log``; the RMSE curve (poses resampled on the camera's frame
 period, :func:`services.offline.analysis.align_poses`) and the plots go to ``<out>``.
+
+The run itself (lock, private folder, router or ``connect``, session, recorder, viewer, children that die
+with the launcher) is the :class:`~services.launch.context.RunContext`'s. Each child gets its settings
+whole, as a file of the run's private folder (``--settings``; the agents and ``swarm sense`` their
+scenario): every field a service has is settable from the lab file, none is rendered into flags.
 """
 
 from __future__ import annotations
 
 import logging
 import socket
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,11 +37,9 @@ from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from services.config.lab import Lab, LabError, encode_lab, parse_endpoint
-from services.config.paths import OutputLock, writable_dir, writable_file
-from services.config.runtime import free_tcp_port, session
 from services.config.scenario import encode_scenario
-from services.config.zenoh_config import ZenohOptions
-from services.sim.launcher import AgentProcesses, RecorderThread, manifest
+from services.config.settings import replace, to_toml
+from services.launch.context import ChildProcesses, RunContext, check_run, cli, manifest
 
 log = logging.getLogger("swarm.lab")
 READY_TIMEOUT = 30.0  # [s] for the fake lab to listen
@@ -96,15 +96,9 @@ class LabResult:
 
 def check_settings(s: LabSettings) -> None:
     """What can be refused before anything starts (LabError / PathError / ValueError, one line each)."""
-    if s.connect and s.listen:
-        raise ValueError("--listen sets where the embedded router listens; with --connect no router is started: give one or the other")
-    if s.record is not None:
-        writable_file(s.record, "recording")
-    writable_dir(s.out)
+    check_run(s.out, s.force, s.connect, s.listen, s.record)
     if s.fake:
         fake_ports(s.lab)
-    with OutputLock(s.out, force=s.force):
-        pass
 
 
 def fake_ports(lab: Lab) -> tuple[str, int, int]:
@@ -124,67 +118,39 @@ def fake_ports(lab: Lab) -> tuple[str, int, int]:
     return host, track_port, base
 
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
-def commands(s: LabSettings, endpoint: str, agents_file: Path, sim_file: Path | None) -> list[tuple[str, dict[str, list[str]]]]:
-    """The lab's process groups in starting order: (group, {process name: command line})."""
+def commands(s: LabSettings, run: RunContext, agents_file: Path, sim_file: Path | None) -> list[tuple[str, dict[str, list[str]]]]:
+    """The lab's process groups in starting order: (group, {process name: command line}); each service's settings are
+    written into the run's private folder here."""
     lab, level = s.lab, s.log_level
-    bus = ["--swarm", lab.swarm, "--mode", "client", "--connect", endpoint, "--log-level", level]
+    bus = ["--mode", "client", "--connect", run.endpoint, "--log-level", level]
     groups: list[tuple[str, dict[str, list[str]]]] = []
     real = lab.real()
-    t = lab.tracker
-    if s.fake:
-        host, track_port, base = fake_ports(lab)
-        fake = ["fake-lab", "--robots", ",".join(r.name for r in real), "--host", host, "--swistrack-port", str(track_port),
-                "--khepera-port-base", str(base), "--layout", t.layout, "--units", t.units, "--seed", str(lab.seed),
-                "--camera-noise", str(lab.fake.camera_noise), "--heading-noise", str(lab.fake.heading_noise),
-                "--rate", str(lab.fake.rate), "--arena", str(lab.arena), "--log-level", level]  # fmt: skip
-        if t.pixels_per_meter is not None:
-            fake += ["--pixels-per-meter", str(t.pixels_per_meter)]
-        ids = [f"{r.tracker_id}={r.name}" for r in real if r.tracker_id is not None and not t.associate]
-        if ids:
-            fake += ["--ids", ",".join(ids)]
-        fake += [a for r in real if r.pose is not None for a in ("--pose", f"{r.name}=" + ",".join(map(repr, r.pose)))]
-        fake += [a for r, (start, seconds) in lab.fake.hide.items() for a in ("--hide", f"{r}={start!r},{seconds!r}")]
-        if real:
-            groups.append(("fake lab", {"fake-lab": _cli(*fake)}))
+    if s.fake and real:
+        fake = run.file("fake-lab.toml", to_toml(lab.fake_settings(*fake_ports(lab))))
+        groups.append(("fake lab", {"fake-lab": cli("fake-lab", "--settings", str(fake), "--log-level", level)}))
     services: dict[str, list[str]] = {}
     if real:
-        track = ["tracker", "--swistrack", t.swistrack, "--layout", t.layout, "--units", t.units,
-                 "--heading-offset", repr(t.heading_offset), "--heading-sign", str(t.heading_sign),
-                 "--origin", ",".join(map(repr, t.origin)), "--gate", repr(t.gate), "--lost-after", str(t.lost_after),
-                 "--status-every", str(s.status_every), *bus]  # fmt: skip
-        if t.pixels_per_meter is not None:
-            track += ["--pixels", "--pixels-per-meter", repr(t.pixels_per_meter)]
-        if t.associate:
-            track += ["--associate", *(a for r in real if r.pose for a in ("--initial", f"{r.name}={r.pose[0]!r},{r.pose[1]!r}"))]
-        else:
-            track += ["--ids", ",".join(f"{r.tracker_id}={r.name}" for r in real)]
-        services["tracker"] = _cli(*track)
-        g = lab.gateway
+        tracker = replace(lab.tracker_settings(), "tracker", status_every=s.status_every)
+        services["tracker"] = cli("tracker", "--settings", str(run.file("tracker.toml", to_toml(tracker))), *bus)
         for r in real:
-            services[f"gateway-{r.name}"] = _cli(
-                "gateway", "--robot", r.name, "--khepera", r.khepera or "", "--axle", repr(g.axle), "--max-speed", repr(g.max_speed),
-                "--max-accel", repr(g.max_accel), "--cmd-timeout", repr(g.cmd_timeout), "--odom-rate", repr(g.odom_rate),
-                *(["--firmware3"] if r.firmware3 else []), *bus,
-            )  # fmt: skip
-    services["sense"] = _cli("sense", "--scenario", str(agents_file), "--max-pose-age", repr(lab.sensing.max_pose_age), *bus)
+            gw = replace(lab.gateway_settings(r), r.name, status_every=s.status_every)
+            services[f"gateway-{r.name}"] = cli("gateway", "--settings", str(run.file(f"gateway-{r.name}.toml", to_toml(gw))), *bus)
+    sense = run.file("sense.toml", to_toml(replace(lab.sensing.options(), "sensing", status_every=s.status_every)))
+    services["sense"] = cli("sense", "--scenario", str(agents_file), "--settings", str(sense), "--swarm", lab.swarm, *bus)
     groups.append(("service", services))
     agents = {
-        r.name: _cli("agent", "--robot", r.name, "--scenario", str(agents_file), "--controller", lab.controller, "--clock", "realtime",
-                     "--status-every", str(s.status_every), *bus)  # fmt: skip
+        r.name: cli("agent", "--robot", r.name, "--scenario", str(agents_file), "--controller", lab.controller, "--clock", "realtime",
+                    "--status-every", str(s.status_every), "--swarm", lab.swarm, *bus)  # fmt: skip
         for r in lab.robots
     }
     groups.append(("agent", agents))
     if sim_file is not None:
         # last in, first out: the simulated robots freeze before their agents go, so its log does not call them dropped
-        groups.append(("simulator", {"simulator": _cli("simulator", "--scenario", str(sim_file), "--realtime", "--sensing", "off", *bus)}))
+        groups.append(("simulator", {"simulator": cli("simulator", "--scenario", str(sim_file), "--realtime", "--sensing", "off", "--swarm", lab.swarm, *bus)}))
     return groups
 
 
-def _wait_listening(host: str, port: int, timeout: float, procs: AgentProcesses) -> None:
+def _wait_listening(host: str, port: int, timeout: float, procs: ChildProcesses) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if any(p.poll() is not None for p in procs.procs):
@@ -256,59 +222,38 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
     result = LabResult(names=names, times=np.empty(0), poses=np.empty((0, len(names), 3)), planned=lab.duration)
     logs = s.out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    with ExitStack() as stack:
-        stack.enter_context(OutputLock(s.out, force=s.force))
+    with RunContext(s.out, s.force, s.connect, s.listen, prefix="swarm-lab-") as run:
         agents_scn, sim_scn = lab.agent_scenario(), lab.sim_scenario()
         (s.out / "lab.toml").write_text(encode_lab(lab))
-        private = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="swarm-lab-")))
-        agents_file = private / "agents.toml"
-        agents_file.write_text(encode_scenario(agents_scn))
-        sim_file = None
-        if sim_scn is not None:
-            sim_file = private / "sim.toml"
-            sim_file.write_text(encode_scenario(sim_scn))
-        if s.connect:
-            endpoint = s.connect[0]
-            opts = ZenohOptions(mode="peer", connect=tuple(s.connect))
-        else:
-            listen = list(s.listen) or [f"tcp/127.0.0.1:{free_tcp_port()}"]
-            endpoint = listen[0]
-            stack.enter_context(session(ZenohOptions(mode="router", listen=tuple(listen))))
-            opts = ZenohOptions(mode="peer", connect=(endpoint,))
-        sess = stack.enter_context(session(opts))
-        stack.enter_context(sess.declare_subscriber(keys.every("pose"), poses.on_pose))
-        recorder = None
+        agents_file = run.file("agents.toml", encode_scenario(agents_scn))
+        sim_file = None if sim_scn is None else run.file("sim.toml", encode_scenario(sim_scn))
+        run.enter(run.session.declare_subscriber(keys.every("pose"), poses.on_pose))
         if s.record is not None:
-            meta = manifest(agents_scn, lab.controller, "realtime", lab.swarm) | {"lab_toml": encode_lab(lab), "fake_lab": str(s.fake)}
-            recorder = stack.enter_context(RecorderThread(sess, s.record, lab.swarm, meta))
-        if s.view is not None:  # swarm lab --view: the viewer beside the lab, its URL printed; stopped with the stack
-            from services.view.server import open_viewer
+            run.record(s.record, lab.swarm, manifest(agents_scn, lab.controller, "realtime", lab.swarm) | {"lab_toml": encode_lab(lab), "fake_lab": str(s.fake)})
+        if s.view is not None:  # swarm lab --view: the viewer beside the lab, its URL printed; stopped with the run
+            run.view(lab.swarm, s.view)
 
-            stack.enter_context(open_viewer(sess, lab.swarm, s.view))
-        groups: list[AgentProcesses] = []
+        def output(name: str):  # type: ignore[no-untyped-def]
+            return run.enter(open(logs / f"{name}.log", "w"))
 
-        def output(name: str):
-            return stack.enter_context(open(logs / f"{name}.log", "w"))
-
-        for what, cmds in commands(s, endpoint, agents_file, sim_file):
-            group = stack.enter_context(AgentProcesses(cmds, output, what=f"{what} process"))
-            groups.append(group)
+        for what, cmds in commands(s, run, agents_file, sim_file):
+            group = run.start(cmds, output, what=f"{what} process")
             if what == "fake lab":
                 host, port, _ = fake_ports(lab)
                 _wait_listening(host, port, READY_TIMEOUT, group)
-        log.info("lab %s: %d processes started on %s", lab.name, sum(len(g.procs) for g in groups), endpoint)
+        groups = run.groups
+        log.info("lab %s: %d processes started on %s", lab.name, sum(len(g.procs) for g in groups), run.endpoint)
         started = time.monotonic()
         t0: float | None = None
         next_report = started
         while not stop.is_set():
             now = time.monotonic()
             for g in groups:
-                for p in g.procs:
-                    rc = p.poll()
-                    label = f"{g.robots[p.pid]} (status {rc})"
-                    if rc is not None and label not in result.failed:
+                for name, rc in g.exited():
+                    label = f"{name} (status {rc})"
+                    if label not in result.failed:
                         result.failed.append(label)
-                        log.warning("%s %s exited during the run with status %d: see %s", g.what, g.robots[p.pid], rc, logs / f"{g.robots[p.pid]}.log")
+                        log.warning("%s %s exited during the run with status %d: see %s", g.what, name, rc, logs / f"{name}.log")
             if result.failed:
                 break
             latest = poses.latest()
@@ -329,9 +274,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
         result.ran = 0.0 if t0 is None else end - t0
         for g in reversed(groups):  # agents first: their last twists are zero; then gateways stop the wheels
             g.terminate(own_exit=0.0)
-        if recorder is not None:
-            result.recording = recorder.finish()
-            result.recording_failed = recorder.sink is None
+        result.recording, result.recording_failed = run.finish_recording()
         result.rejected_poses = poses.rejections.total
         if t0 is not None:
             result.times, result.poses, result.gaps = poses.aligned(t0)

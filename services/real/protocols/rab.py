@@ -4,7 +4,7 @@ From the protocol facts (``shared/reference/PROTOCOLS.md``): every 50 ms the boa
 prints one line per robot it saw in that cycle, ``$RELATIVEPOSITION,<id>,<range>,<bearing>``, with
 ``id`` the emitter's board id (0..31), ``range`` [m] and ``bearing`` [rad, the receiver's frame,
 0 = straight ahead, counter-clockwise positive]. A line ends with ``\\n`` or ``\\r\\n``; an NMEA
-checksum ``*HH`` (the XOR of the bytes between ``$`` and ``*``, :func:`services.real.nmea.checksum`)
+checksum ``*HH`` (the XOR of the bytes between ``$`` and ``*``, :func:`services.real.protocols.lines.checksum`)
 is verified when present. Numbers are strict: finite, ``range >= 0``; the bearing is wrapped to
 (-pi, pi].
 
@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 from agents.core.geometry import wrap_angle
-from services.real.nmea import DollarLines, strict_float, strict_int
+from services.real.protocols.lines import DollarLines, strict_float, strict_int
 
 COMMAND = "RELATIVEPOSITION"
 MAX_LINE = 256  # bytes between '$' and the line end; longer lines are dropped and counted

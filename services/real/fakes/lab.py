@@ -20,51 +20,60 @@ import socket
 import threading
 import time
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 
-from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
-from services.real.nmea import LAYOUTS, encode_line
+from services.config.settings import Finite, Name, Settings
+from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
+from services.real.protocols.swistrack import LAYOUTS, encode_line
 
 log = logging.getLogger("swarm.fake-lab")
 SEND_TIMEOUT = 1.0  # [s] a client that takes no bytes for this long is dropped, so one slow reader stalls nobody
 
 
-@dataclass
-class FakeLabSettings:
-    robots: list[str]
-    poses: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # [m, m, rad]; missing: random
+NonNegative = Annotated[float, msgspec.Meta(ge=0, le=1e3)]
+Port = Annotated[int, msgspec.Meta(ge=0, le=65535)]
+
+
+class FakeOptions(Settings, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The fake camera: noise of each tracked coordinate [m] and heading [rad], tracking steps per second, and
+    ``hide``: robot -> (from [s], for [s]) after the first client connected, the camera loses it (an occlusion,
+    a bad blob: tests of stop-and-go). The lab file's ``[fake]``."""
+
+    camera_noise: NonNegative = 0.005
+    heading_noise: NonNegative = 0.02
+    rate: Annotated[float, msgspec.Meta(gt=0, le=1000.0)] = 30.0
+    hide: dict[Name, tuple[NonNegative, Annotated[float, msgspec.Meta(gt=0, le=1e6)]]] = msgspec.field(default_factory=dict)
+
+
+class FakeLabSettings(FakeOptions, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """``swarm fake-lab``: the robots (poses [m, m, rad]; missing: random in ``arena`` [m] from ``seed``), where each
+    part listens (port 0: a free one), the tracker ids the camera reports (a robot without one is a -1 blob), and
+    the camera's ``$PARTICLE`` layout, world units and image scale [px/m]."""
+
+    robots: list[Name]
+    poses: dict[Name, tuple[Finite, Finite, Finite]] = msgspec.field(default_factory=dict)
     host: str = "127.0.0.1"
-    swistrack_port: int = 3000  # 0: a free port
-    khepera_ports: dict[str, int] = field(default_factory=dict)  # robot -> port (0 or missing: a free port)
-    ids: dict[str, int] = field(default_factory=dict)  # robot -> tracker id; a robot without one is a -1 blob
-    layout: str = "2011"
-    units: str = "m"  # of the world coordinates: "m" | "mm"
-    pixels_per_meter: float = 200.0
-    camera_noise: float = 0.005  # [m] standard deviation of each tracked coordinate
-    heading_noise: float = 0.02  # [rad]
-    rate: float = 30.0  # [Hz] tracking steps
-    arena: float = 3.0  # [m] side of the square where random starting poses are drawn
-    seed: int = 0
-    # robot -> (from [s], for [s]) after the first client connected: the camera loses it (occlusion, a bad blob)
-    hide: dict[str, tuple[float, float]] = field(default_factory=dict)
+    swistrack_port: Port = 3000
+    khepera_ports: dict[Name, Port] = msgspec.field(default_factory=dict)
+    ids: dict[Name, Annotated[int, msgspec.Meta(ge=0)]] = msgspec.field(default_factory=dict)
+    layout: Literal[LAYOUTS] = "2011"  # type: ignore[valid-type]
+    units: Literal["m", "mm"] = "m"
+    pixels_per_meter: Annotated[float, msgspec.Meta(gt=0, le=1e6)] = 200.0
+    arena: Annotated[float, msgspec.Meta(gt=0, le=1e4)] = 3.0
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
 
     def __post_init__(self) -> None:
-        if self.layout not in LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, not {self.layout!r}")
-        if self.units not in ("m", "mm"):
-            raise ValueError(f"units must be m or mm, not {self.units!r}")
         if len(set(self.robots)) != len(self.robots) or not self.robots:
             raise ValueError(f"give one or more distinct robots, not {self.robots}")
         for r in [*self.poses, *self.khepera_ports, *self.ids, *self.hide]:
             if r not in self.robots:
                 raise ValueError(f"{r!r} is not one of the fake lab's robots {', '.join(self.robots)}")
-        ids = [i for i in self.ids.values()]
-        if len(set(ids)) != len(ids) or any(i < 0 for i in ids):
-            raise ValueError(f"tracker ids must be distinct and >= 0, got {self.ids}")
-        if not (self.rate > 0 and self.pixels_per_meter > 0 and self.camera_noise >= 0 and self.heading_noise >= 0):
-            raise ValueError("rate and pixels per meter must be > 0, camera and heading noise >= 0")
+        ids = list(self.ids.values())
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"tracker ids must be distinct, got {self.ids}")
 
 
 def particle_line(layout: str, pid: int, x: float, y: float, theta: float, units: str, ppm: float) -> bytes:

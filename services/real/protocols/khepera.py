@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
+from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, wheel_speeds
 
 UNITS_PER_MMS = 144.01  # motor units per mm/s, firmware < 3.0
 UNITS_PER_MMS_FIRMWARE3 = 218.72
@@ -71,13 +71,6 @@ def twist_to_wheels(
     left, right = wheel_speeds(u, omega, axle, max_speed)
     scale = 1000.0 * units_per_mms  # m/s -> mm/s -> motor units
     return int(round(left * scale)), int(round(right * scale))
-
-
-def wheel_speeds(u: float, omega: float, axle: float = KHEPERA3_AXLE, max_speed: float = KHEPERA3_MAX_WHEEL_SPEED) -> tuple[float, float]:
-    """(u [m/s], omega [rad/s]) -> (left, right) wheel speeds [m/s], limited as :func:`twist_to_wheels` says."""
-    su, sw = Saturation(mode="wheels", max_speed=max_speed, axle=axle).apply(u, omega)
-    half = 0.5 * axle * float(sw)
-    return float(su) - half, float(su) + half
 
 
 def encoder_delta(previous: int, current: int) -> int:

@@ -5,6 +5,12 @@ line), commands ``D E R I N B`` answered as the firmware does, other letters ign
 moves as a differential drive with its wheel speeds (motor units / ``units_per_mms`` per mm/s),
 integrated exactly over the wall-clock time between commands; its encoders count ticks of
 ``METRES_PER_TICK`` and wrap around as signed 32-bit counters.
+
+What the robot itself received is its own record, for fault tests: ``received`` holds every command
+line with the monotonic time it arrived, ``speed_log`` every ``D`` it applied. Faults a test injects:
+``reply_delay`` [s] (a slow serial line: every reply that late), ``silent`` (letters it does not
+answer, e.g. ``{"R"}``: encoder reads that fail), ``garbage`` (letters answered with garbage),
+:meth:`FakeKhepera.drop` (the line cut; the wheels keep their speeds, as the firmware's do).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import time
 from dataclasses import dataclass
 
 from agents.core.kinematics import KHEPERA3_AXLE
-from services.real.khepera import METRES_PER_TICK, UNITS_PER_MMS
+from services.real.protocols.khepera import METRES_PER_TICK, UNITS_PER_MMS
 
 log = logging.getLogger("swarm.fake-khepera")
 
@@ -47,6 +53,13 @@ class FakeKhepera:
         self._ticks = [float(s.encoder_start), float(s.encoder_start)]
         self._at = time.monotonic()
         self.commands = 0
+        self.received: list[tuple[float, int, str]] = []  # (monotonic time, connection number from 1, command line) of every command
+        self.speed_log: list[tuple[float, int, int]] = []  # (monotonic time, left, right) of every D applied
+        self.reply_delay = 0.0  # [s]
+        self.silent: set[str] = set()
+        self.garbage: set[str] = set()
+        self.connections = 0
+        self._conn: socket.socket | None = None
 
     def __enter__(self) -> "FakeKhepera":
         self.sock = socket.create_server((self.s.host, self.s.port))
@@ -89,10 +102,14 @@ class FakeKhepera:
         with self._lock:
             self._advance()
             self.commands += 1
+            self.received.append((time.monotonic(), self.connections, line.strip()))
+            if letter in self.silent:
+                return None
             try:
                 if letter == "D":
                     left, right = ints()
                     self.speeds = (left, right)
+                    self.speed_log.append((time.monotonic(), left, right))
                     return "d"
                 if letter == "E":
                     return f"e,{self.speeds[0]},{self.speeds[1]}"
@@ -118,6 +135,8 @@ class FakeKhepera:
                 continue
             except OSError:
                 return
+            self.connections += 1
+            self._conn = conn
             with conn:
                 conn.settimeout(0.2)
                 buf = b""
@@ -133,10 +152,25 @@ class FakeKhepera:
                     buf += data
                     *lines, buf = buf.replace(b"\r", b"").split(b"\n")
                     for raw in lines:
-                        reply = self.answer(raw.decode("ascii", "replace"))
+                        text = raw.decode("ascii", "replace")
+                        reply = self.answer(text)
+                        if reply is not None and text[:1] in self.garbage:
+                            reply = "\x00\xff" + reply[::-1] + ",,x"
                         if reply is not None:
+                            if self.reply_delay > 0 and stop.wait(self.reply_delay):
+                                break
                             try:
-                                conn.sendall(reply.encode() + b"\r\n")
+                                conn.sendall(reply.encode("latin-1") + b"\r\n")
                             except OSError:
                                 break
+            self._conn = None
             # the line dropped: like the firmware, the wheels keep the last speeds they were given
+
+    def drop(self) -> None:
+        """Cut the current connection (a serial-to-TCP bridge that lost its client); the robot keeps its speeds."""
+        conn = self._conn
+        if conn is not None:
+            try:
+                conn.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
