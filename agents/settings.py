@@ -4,7 +4,7 @@ and how it runs (keys, clock, period). Built from a scenario in one place for ev
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -39,7 +39,6 @@ class AgentSettings:
     odom_timeout: float = 0.5
     status_every: float = 10.0
     orphan_timeout: float = 30.0  # [s] lockstep: exit once the simulator's token has been gone this long
-    stats: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -73,8 +72,7 @@ class AgentSettings:
 
 
 def host_groups(robots: list[str], per_process: int) -> dict[str, list[str]]:
-    """Robots split, in order, into agent processes of ``per_process`` robots each (an agent host when more
-    than one: :mod:`agents.host`), each named by its robots: ``r4`` alone, ``r0-r2`` for r0, r1, r2."""
+    """Robots split, in order, into agent processes of ``per_process`` robots each (:mod:`agents.runtime`), each named by its robots: ``r4`` alone, ``r0-r2`` for r0, r1, r2."""
     if per_process < 1:
         raise ValueError(f"agents per process must be >= 1, not {per_process}")
     groups = [robots[i : i + per_process] for i in range(0, len(robots), per_process)]

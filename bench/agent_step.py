@@ -7,7 +7,7 @@ step every 64 ms and each neighbour observed every 2 s with a random phase (the 
 so about one step in ten carries a reading; the breakdown rows time steps without and with one.
 
 A second section times 64 hosted robots: one ``AgentCore`` whose batch has 64 rows, stepped with one
-generator per row (as ``agents.host.AgentHost`` does), on the same schedule, for 3 and 8 neighbours.
+generator per row (as ``agents.runtime.AgentRuntime`` does with several robots), on the same schedule, for 3 and 8 neighbours.
 Beside it, in the same run and interleaved step by step, the floor no implementation can beat: 64 other
 generators of the same kind (PCG64) drawing exactly the random numbers that step drew, each row in one call
 (as the step draws a full-width row) -- the prediction's float32 uniforms (2 x neighbours x 512 per row) --

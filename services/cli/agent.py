@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from agents.node import AgentNode
+    from agents.runtime import AgentRuntime
     from agents.settings import AgentSettings
     from services.config.runtime import session, setup_logging, stop_on_signals
     from services.config.scenario import Scenario, load_scenario
@@ -87,10 +87,4 @@ def run(args: argparse.Namespace) -> int:
     ]
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
-        if len(settings) == 1:
-            rc = AgentNode(sess, settings[0]).run(stop)
-        else:
-            from agents.host import AgentHost
-
-            rc = AgentHost(sess, settings).run(stop)
-    return rc
+        return AgentRuntime(sess, settings).run(stop)
