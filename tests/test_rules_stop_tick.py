@@ -39,16 +39,21 @@ RUN_WITHIN = 120.0  # [s] a 2 s lockstep run of three robots, start to end
 EXIT_WITHIN = 60.0  # [s] agents leaving after the run's end (far below NEVER_ORPHANED: not the orphan timeout)
 NEVER_ORPHANED = 600.0  # [s] --orphan-timeout when only the stop tick may end the agents within the test
 ORPHAN_TIMEOUT = 5.0  # [s] --orphan-timeout of the agents whose simulator is killed
-DURATION = 2.0  # [s] simulated: 31 lockstep steps of 0.064 s
+DURATION = 2.0  # [s] simulated: 31 lockstep steps of fig6b's 0.064 s
 ROBOTS = ("r0", "r1", "r2")
 
 
-def write_scenario(tmp_path: Path) -> Path:
+def scenario():  # type: ignore[no-untyped-def]
+    """fig6b with three robots (the run's duration is given to the simulator on its command line)."""
     fig6b = PROFILES["fig6b"]
     scn = msgspec.structs.replace(fig6b, runs=1, world=msgspec.structs.replace(fig6b.world, robots=len(ROBOTS)))
     assert scn.robot_names() == list(ROBOTS)
+    return scn
+
+
+def write_scenario(tmp_path: Path) -> Path:
     path = tmp_path / "three.toml"
-    path.write_text(encode_scenario(scn))
+    path.write_text(encode_scenario(scenario()))
     return path
 
 
@@ -86,7 +91,7 @@ def exit_status(p, timeout: float, what: str) -> int:  # type: ignore[no-untyped
 
 def test_agents_leave_on_the_stop_tick_with_status_0(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     _, _, sim, agents = start_swarm(procs, tmp_path, NEVER_ORPHANED, DURATION)
-    steps = round(DURATION / 0.064)
+    steps = msgspec.structs.replace(scenario(), duration=DURATION).steps  # the stop tick is numbered after the last step
     rc_sim = exit_status(sim, RUN_WITHIN, "the simulator")
     sim.close_streams()
     assert rc_sim == 0 and any(ln.startswith("run complete") for ln in sim.lines["stdout"]), sim.output()
