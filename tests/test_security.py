@@ -4,11 +4,18 @@ Each test runs against both routers, ``swarm router --zenoh-config router.json5`
 (subprocesses on a free loopback port), with configurations made by ``write_secure_configs`` for swarm ``S`` and
 robots r0..r2; the clients are in-process sessions opened from the generated client files. zenohd: ``$SWARM_ZENOHD``
 or the ``make zenohd`` build; missing, its cases skip (fail with CI=true).
+
+No test sleeps for the bus to settle: a publisher first waits until the router has told it of the subscriber
+(``wait_until_matched``), and a test that shows a forbidden message goes nowhere ends when the *allowed* message
+sent after every forbidden one has arrived. Where both travel the same path (one client's session to the router
+to one subscriber's session: Zenoh keeps a reliable priority's messages in order along it), a forbidden message
+let through would have arrived first.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import socket
 import stat
 import subprocess
@@ -16,7 +23,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
@@ -28,6 +35,7 @@ from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, encode_scenario
 from services.ops import acl as A
 from services.ops import certs as C
+from tests.waiting import wait_until_matched
 from tests.zenohd import zenohd_or_skip
 
 SWARM = [sys.executable, "-m", "services.cli"]
@@ -35,8 +43,16 @@ REPO = Path(__file__).resolve().parent.parent
 S = "S"
 ROBOTS = ("r0", "r1", "r2")
 SERVICES = ("simulator", "recorder", "status")
-SETTLE = 0.3  # [s] for declarations to reach the router and back
-DEADLINE = 5.0  # [s] for something that must arrive
+DEADLINE = 10.0  # [s] for something that must arrive (a bound on a wait, never a delay)
+BLOCK = zenoh.CongestionControl.BLOCK  # the tests' publishers never drop: a message missing was refused, not shed
+# The routers log which ACL subject a session matched (Zenoh's access_control module, level info); the
+# `swarm router` CLI leaves Zenoh's own log off, so the test starts it with that log on and nothing else changed.
+ACL_LOG = "warn,zenoh::net::routing::interceptor::access_control=info"
+SWARM_ROUTER_WITH_ACL_LOG = [
+    sys.executable, "-c",
+    f"import sys, zenoh; zenoh.init_log_from_env_or({ACL_LOG!r}); from services.cli import main; sys.exit(main())",
+]  # fmt: skip
+NO_SUBJECT = "did not match any configured ACL subject"  # the router's line for a session its ACL knows nothing of
 
 
 def wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
@@ -55,8 +71,8 @@ def wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
 class Secure:
     """A generated deployment and its running router."""
 
-    def __init__(self, out: Path, port: int, kind: str) -> None:
-        self.out, self.port, self.kind = out, port, kind
+    def __init__(self, out: Path, port: int, kind: str, router) -> None:  # type: ignore[no-untyped-def]
+        self.out, self.port, self.kind, self.router = out, port, kind, router
         self.endpoint = f"tls/127.0.0.1:{port}"
 
     def client_file(self, name: str) -> Path:
@@ -84,15 +100,15 @@ def secure(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
     if kind == "zenohd":
         cmd_head = [str(zenohd_or_skip()), "-c"]
     else:
-        cmd_head = [*SWARM, "router", "--zenoh-config"]
+        cmd_head = [*SWARM_ROUTER_WITH_ACL_LOG, "router", "--zenoh-config"]
     out = tmp_path_factory.mktemp(f"secure-{kind}")
     port = free_tcp_port()
     endpoint = f"tls/127.0.0.1:{port}"
     # also on 127.0.0.2 (loopback too), an address the router's certificate does not name
     A.write_secure_configs(out, S, ROBOTS, endpoint, services=SERVICES, listen=[endpoint, f"tls/127.0.0.2:{port}"])
-    router = module_procs.start([*cmd_head, str(out / A.ROUTER_FILE)])
+    router = module_procs.start([*cmd_head, str(out / A.ROUTER_FILE)], env={**os.environ, "RUST_LOG": ACL_LOG})
     wait_port(port, router)
-    yield Secure(out, port, kind)
+    yield Secure(out, port, kind, router)
     router.terminate()
     router.wait(timeout=10)
 
@@ -119,34 +135,41 @@ def refused(config: zenoh.Config) -> str | None:
 
 
 class Inbox:
+    """What a subscriber (or liveliness subscriber) got, by key and by payload; a test waits on it, not on the clock."""
+
     def __init__(self) -> None:
         self.keys: Counter[str] = Counter()
-        self.lock = threading.Lock()
+        self.payloads: Counter[bytes] = Counter()
+        self.cond = threading.Condition()
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        with self.lock:
+        with self.cond:
             self.keys[str(sample.key_expr)] += 1
+            self.payloads[sample.payload.to_bytes()] += 1
+            self.cond.notify_all()
 
     def count(self, key: str | None = None) -> int:
-        with self.lock:
+        with self.cond:
             return sum(self.keys.values()) if key is None else self.keys[key]
 
+    def wait(self, what: str, ready: Callable[[], bool], timeout: float = DEADLINE) -> None:
+        """Until ``ready()`` (called under the inbox's lock: use ``keys``/``payloads``); fails naming ``what``."""
+        with self.cond:
+            if not self.cond.wait_for(ready, timeout):
+                pytest.fail(f"{what} did not arrive within {timeout:g} s: the test cannot tell a denial from a broken bus ({dict(self.keys)})")
 
-def publish_until(arrived, *puts, deadline: float = DEADLINE, extra: int = 10) -> None:  # type: ignore[no-untyped-def]
-    """Call every ``puts`` callable in turn until ``arrived()``, then ``extra`` rounds more (the forbidden ones had
-    as many chances as the allowed one after it got through); fails at ``deadline``."""
-    end = time.monotonic() + deadline
-    while not arrived():
-        if time.monotonic() > end:
-            pytest.fail("the allowed message never arrived: the test cannot tell a denial from a broken bus")
-        for put in puts:
-            put()
-        time.sleep(0.02)
-    for _ in range(extra):
-        for put in puts:
-            put()
-        time.sleep(0.01)
-    time.sleep(SETTLE)
+
+ROUNDS = 10
+
+
+def exchange(allowed: Callable[[], None], inbox: Inbox, key: str, *forged: Callable[[], None], rounds: int = ROUNDS) -> None:
+    """``rounds`` rounds of every ``forged`` send, then the ``allowed`` one (its route already matched); returns once
+    ``inbox`` holds all ``rounds`` allowed messages on ``key``: the last one left after every forged one."""
+    for _ in range(rounds):
+        for f in forged:
+            f()
+        allowed()
+    inbox.wait(f"{rounds} allowed messages on {key}", lambda: inbox.keys[key] >= rounds)
 
 
 # ---------------------------------------------------------------- authentication
@@ -236,15 +259,18 @@ def test_an_agent_commands_only_its_own_robot(secure: Secure) -> None:
     with sessions(secure, "simulator", "r1") as (sim, r1):
         inbox = Inbox()
         subs = [sim.declare_subscriber(f"swarm/{S}/{r}/cmd_vel", inbox) for r in ROBOTS]  # as the simulator does
-        own, other = r1.declare_publisher(f"swarm/{S}/r1/cmd_vel"), r1.declare_publisher(f"swarm/{S}/r2/cmd_vel")
-        time.sleep(SETTLE)
-        publish_until(
-            lambda: inbox.count(f"swarm/{S}/r1/cmd_vel") >= 3,
+        own = r1.declare_publisher(f"swarm/{S}/r1/cmd_vel", congestion_control=BLOCK)
+        other = r1.declare_publisher(f"swarm/{S}/r2/cmd_vel", congestion_control=BLOCK)
+        wait_until_matched(own)
+        # r1 -> router -> simulator for all three: a forged twist let through would arrive before the last own one
+        exchange(
             lambda: own.put(b"mine"),
+            inbox,
+            f"swarm/{S}/r1/cmd_vel",
             lambda: other.put(b"forged"),
-            lambda: r1.put(f"swarm/{S}/r0/cmd_vel", b"forged"),  # without a publisher, too
+            lambda: r1.put(f"swarm/{S}/r0/cmd_vel", b"forged", congestion_control=BLOCK),  # without a publisher, too
         )
-        assert inbox.count(f"swarm/{S}/r1/cmd_vel") >= 3
+        assert inbox.count(f"swarm/{S}/r1/cmd_vel") == ROUNDS
         assert inbox.count(f"swarm/{S}/r2/cmd_vel") == 0 and inbox.count(f"swarm/{S}/r0/cmd_vel") == 0, inbox.keys
         for s in subs:
             s.undeclare()
@@ -259,40 +285,83 @@ def test_an_agent_reads_only_its_own_readings(secure: Secure) -> None:
             r1.declare_subscriber(f"swarm/{S}/*/obs", spy_wild),
             r1.declare_subscriber("**", spy_all),
         ]
-        pub = sim.declare_publisher(f"swarm/{S}/r2/obs")
-        time.sleep(SETTLE)
-        publish_until(lambda: own2.count() >= 3, lambda: pub.put(b"reading"))
-        assert own2.count() >= 3
+        pub = sim.declare_publisher(f"swarm/{S}/r2/obs", congestion_control=BLOCK)
+        wait_until_matched(pub)
+        # the router routes each reading to every subscriber it let through in one step: r2's copy is the spies' bound
+        exchange(lambda: pub.put(b"reading"), own2, f"swarm/{S}/r2/obs")
+        assert own2.count() == ROUNDS
         assert spy_exact.count() == spy_wild.count() == spy_all.count() == 0, (spy_exact.keys, spy_wild.keys, spy_all.keys)
         for s in subs:
             s.undeclare()
 
 
-def test_mixed_credentials_match_no_identity(secure: Secure) -> None:
-    """r1's certificate with r2's user and password: both are valid, so the session opens, but the subject is
-    the certificate's CN AND the user name, so this matches no identity: default deny, it gets and sends nothing."""
-    pw2 = secure.client_doc("r2")["transport"]["auth"]["usrpwd"]["password"]
+def test_a_certificate_with_another_identitys_password_opens_a_session_that_can_do_nothing(secure: Secure) -> None:
+    """r1's certificate with r0's real user name and password. Zenoh checks each alone (a certificate the CA
+    signed; a user:password pair of the dictionary), so the session opens; the ACL subject is the certificate's
+    CN AND the user name, and r1+r0 is no subject: the router says so and denies it everything, while r0's own
+    session does each of the same things on the same router."""
+    own0 = secure.client_doc("r0")["transport"]["auth"]["usrpwd"]
 
-    def mixed(doc: dict) -> None:
-        doc["transport"]["auth"]["usrpwd"] = {"user": "r2", "password": pw2}
+    def chimera_config(doc: dict) -> None:
+        doc["transport"]["auth"]["usrpwd"] = dict(own0)
 
     with ExitStack() as stack:
-        (sim,) = stack.enter_context(sessions(secure, "simulator"))
-        chimera = zenoh.open(secure.config("r1", mixed))
+        sim, r0, r1, st = stack.enter_context(sessions(secure, "simulator", "r0", "r1", "status"))
+        chimera = zenoh.open(secure.config("r1", chimera_config))
         stack.callback(chimera.close)
-        got, sim_in = Inbox(), Inbox()
-        subs = [chimera.declare_subscriber(f"swarm/{S}/r2/obs", got), sim.declare_subscriber(f"swarm/{S}/r2/cmd_vel", sim_in)]
-        obs = sim.declare_publisher(f"swarm/{S}/r2/obs")
-        cmd = chimera.declare_publisher(f"swarm/{S}/r2/cmd_vel")
-        time.sleep(SETTLE)
-        for _ in range(20):
-            obs.put(b"reading")
-            cmd.put(b"twist")
-            time.sleep(0.02)
-        time.sleep(SETTLE)
-        assert got.count() == 0 and sim_in.count() == 0, (got.keys, sim_in.keys)
-        for s in subs:
-            s.undeclare()
+        # authenticated (TLS and usrpwd passed), and the router's ACL found no subject for it: default deny
+        assert list(chimera.info.routers_zid()), "the mixed credentials must open a session: both halves are valid"
+        secure.router.wait_for_line(f"{chimera.info.zid()} {NO_SUBJECT}", timeout=DEADLINE)
+        assert not any(f"{z} {NO_SUBJECT}" in line for z in (r0.info.zid(), r1.info.zid()) for line in secure.router.lines["stdout"])
+
+        # publish r0's cmd_vel: never told of the simulator's subscriber, and what it sends reaches nobody
+        cmds = Inbox()
+        subs = [sim.declare_subscriber(f"swarm/{S}/r0/cmd_vel", cmds)]
+        forged = chimera.declare_publisher(f"swarm/{S}/r0/cmd_vel", congestion_control=BLOCK)
+        own = r0.declare_publisher(f"swarm/{S}/r0/cmd_vel", congestion_control=BLOCK)
+        wait_until_matched(own)
+        assert not forged.matching_status.matching  # the router declares no subscriber to it (egress denied)
+        for _ in range(ROUNDS):
+            forged.put(b"forged")
+            chimera.put(f"swarm/{S}/r0/cmd_vel", b"forged", congestion_control=BLOCK)
+        exchange(lambda: own.put(b"mine"), cmds, f"swarm/{S}/r0/cmd_vel")
+        assert cmds.payloads[b"forged"] == 0 and cmds.payloads[b"mine"] == ROUNDS, cmds.payloads
+
+        # receive r0's obs: r0 gets every reading, the chimera none, on the exact key or on everything
+        got0, spy = Inbox(), Inbox()
+        subs += [r0.declare_subscriber(f"swarm/{S}/r0/obs", got0), chimera.declare_subscriber(f"swarm/{S}/r0/obs", spy),
+                 chimera.declare_subscriber("**", spy)]  # fmt: skip
+        obs = sim.declare_publisher(f"swarm/{S}/r0/obs", congestion_control=BLOCK)
+        wait_until_matched(obs)
+        exchange(lambda: obs.put(b"reading"), got0, f"swarm/{S}/r0/obs")
+        assert spy.count() == 0, spy.keys
+
+        # declare r0's agent token: nobody sees it; r1's own token, declared after it, is seen, then r0's own
+        alive = Inbox()
+        watch = [sim.liveliness().declare_subscriber(f"swarm/{S}/*/alive/agent", alive, history=True)]
+        forged_token = chimera.liveliness().declare_token(f"swarm/{S}/r0/alive/agent")
+        tokens = [r1.liveliness().declare_token(f"swarm/{S}/r1/alive/agent")]
+        alive.wait("r1's token", lambda: alive.keys[f"swarm/{S}/r1/alive/agent"] >= 1)
+        listed = {str(r.ok.key_expr) for r in st.liveliness().get("swarm/*/*/alive/*", timeout=DEADLINE) if r.ok}
+        assert listed == {f"swarm/{S}/r1/alive/agent"} and alive.count(f"swarm/{S}/r0/alive/agent") == 0, (listed, alive.keys)
+        forged_token.undeclare()  # from here on the chimera's session holds no token its own queries could answer locally
+        tokens.append(r0.liveliness().declare_token(f"swarm/{S}/r0/alive/agent"))
+        alive.wait("r0's own token", lambda: alive.keys[f"swarm/{S}/r0/alive/agent"] >= 1)  # the watcher would have seen it
+
+        # query liveliness: r0 asks for the simulator's token and gets it; the same queries from the chimera get no
+        # answer at all (the router drops them: each ends at its own timeout, empty); nor does it watch tokens
+        simulator = f"swarm/{S}/world/alive/simulator"
+        tokens.append(sim.liveliness().declare_token(simulator))
+        alive_sim, spy_alive = Inbox(), Inbox()
+        watch.append(st.liveliness().declare_subscriber(simulator, alive_sim, history=True))
+        alive_sim.wait("the simulator's token", lambda: alive_sim.keys[simulator] >= 1)  # the router holds it now
+        watch.append(chimera.liveliness().declare_subscriber(f"swarm/{S}/**", spy_alive, history=True))
+        assert {str(r.ok.key_expr) for r in r0.liveliness().get(simulator, timeout=DEADLINE) if r.ok} == {simulator}
+        assert [r for r in chimera.liveliness().get(simulator, timeout=2.0)] == []
+        assert [r for r in chimera.liveliness().get(f"swarm/{S}/**", timeout=2.0)] == []  # r0's, r1's and the simulator's are there
+        assert spy_alive.count() == 0 and spy.count() == 0, (spy_alive.keys, spy.keys)
+        for x in (*tokens, *watch, *subs, forged, own, obs):
+            x.undeclare()
 
 
 def test_the_recorder_hears_every_publisher(secure: Secure) -> None:
@@ -302,19 +371,15 @@ def test_the_recorder_hears_every_publisher(secure: Secure) -> None:
     with sessions(secure, "recorder", "r1", "simulator") as (rec, r1, sim):
         inbox = Inbox()
         sub = rec.declare_subscriber(f"swarm/{S}/**", inbox)
-        belief, pose = r1.declare_publisher(f"swarm/{S}/r1/belief"), sim.declare_publisher(f"swarm/{S}/r0/pose")
-        time.sleep(SETTLE)
-        publish_until(
-            lambda: inbox.count(f"swarm/{S}/r1/belief") >= 1 and inbox.count(f"swarm/{S}/r0/pose") >= 1,
-            lambda: belief.put(b"b"),
-            lambda: pose.put(b"p"),
-            extra=0,
-        )
-        forged = r1.declare_publisher(f"swarm/{S}/r1/pose")  # a robot may not fake its pose, even for the recorder
-        for _ in range(10):
-            forged.put(b"fake")
-            time.sleep(0.01)
-        time.sleep(SETTLE)
+        belief = r1.declare_publisher(f"swarm/{S}/r1/belief", congestion_control=BLOCK)
+        pose = sim.declare_publisher(f"swarm/{S}/r0/pose", congestion_control=BLOCK)
+        wait_until_matched(belief)  # the regression: without the egress rule this never happens
+        wait_until_matched(pose)
+        pose.put(b"p")
+        inbox.wait("the simulator's pose", lambda: inbox.keys[f"swarm/{S}/r0/pose"] >= 1)
+        forged = r1.declare_publisher(f"swarm/{S}/r1/pose", congestion_control=BLOCK)  # a robot may not fake its pose, even for the recorder
+        # r1 -> router -> recorder for both: a forged pose let through would arrive before the last belief
+        exchange(lambda: belief.put(b"b"), inbox, f"swarm/{S}/r1/belief", lambda: forged.put(b"fake"))
         assert inbox.count(f"swarm/{S}/r1/pose") == 0, inbox.keys
         sub.undeclare()
 
@@ -325,20 +390,22 @@ def test_liveliness_follows_the_acl(secure: Secure) -> None:
     with sessions(secure, "simulator", "r1", "status") as (sim, r1, st):
         seen = Inbox()
         watch = sim.liveliness().declare_subscriber(f"swarm/{S}/*/alive/agent", seen, history=True)
-        tokens = [r1.liveliness().declare_token(f"swarm/{S}/r1/alive/agent"), r1.liveliness().declare_token(f"swarm/{S}/r2/alive/agent")]
+        # the forged token first: r1 -> router -> simulator for both, so it would be seen before r1's own
+        tokens = [r1.liveliness().declare_token(f"swarm/{S}/r2/alive/agent"), r1.liveliness().declare_token(f"swarm/{S}/r1/alive/agent")]
         sim_token = sim.liveliness().declare_token(f"swarm/{S}/world/alive/simulator")
-        end = time.monotonic() + DEADLINE
-        while seen.count(f"swarm/{S}/r1/alive/agent") == 0 and time.monotonic() < end:
-            time.sleep(0.05)
-        time.sleep(SETTLE)
+        seen.wait("r1's token", lambda: seen.keys[f"swarm/{S}/r1/alive/agent"] >= 1)
         assert seen.count(f"swarm/{S}/r1/alive/agent") == 1 and seen.count(f"swarm/{S}/r2/alive/agent") == 0, seen.keys
-        replies = {str(r.ok.key_expr) for r in r1.liveliness().get(f"swarm/{S}/world/alive/simulator", timeout=2.0) if r.ok}
+        at_router = Inbox()  # the queries below ask the router: first, its table must hold the simulator's token
+        watch_sim = st.liveliness().declare_subscriber(f"swarm/{S}/world/alive/simulator", at_router, history=True)
+        at_router.wait("the simulator's token", lambda: at_router.count() >= 1)
+        replies = {str(r.ok.key_expr) for r in r1.liveliness().get(f"swarm/{S}/world/alive/simulator", timeout=DEADLINE) if r.ok}
         assert replies == {f"swarm/{S}/world/alive/simulator"}
-        listed = {str(r.ok.key_expr) for r in st.liveliness().get("swarm/*/*/alive/*", timeout=2.0) if r.ok}
+        listed = {str(r.ok.key_expr) for r in st.liveliness().get("swarm/*/*/alive/*", timeout=DEADLINE) if r.ok}
         assert listed == {f"swarm/{S}/r1/alive/agent", f"swarm/{S}/world/alive/simulator"}, listed
         for t in (*tokens, sim_token):
             t.undeclare()
         watch.undeclare()
+        watch_sim.undeclare()
 
 
 # ---------------------------------------------------------------- the swarm still runs
@@ -375,7 +442,7 @@ def test_certificates_name_their_identity(tmp_path: Path) -> None:
     from cryptography.x509.oid import NameOID
 
     files = C.write_certs(C.CertSettings(out=tmp_path, names=("router", "r0"), hosts={"router": ("router.lab", "10.0.0.2")}))
-    ca = x509.load_pem_x509_certificate(C.ca_paths(tmp_path)[0].read_bytes())
+    ca = x509.load_pem_x509_certificate(C.ca_cert_path(tmp_path).read_bytes())
     for name in ("router", "r0"):
         cert = x509.load_pem_x509_certificate(C.cert_path(tmp_path, name).read_bytes())
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
@@ -387,29 +454,75 @@ def test_certificates_name_their_identity(tmp_path: Path) -> None:
     for f in files:
         mode = stat.S_IMODE(f.stat().st_mode)
         assert mode == (0o600 if f.name.endswith("-key.pem") else 0o644), (f, oct(mode))
+    assert stat.S_IMODE((tmp_path / C.KEYS).stat().st_mode) == 0o700
+    assert sorted(p.name for p in (tmp_path / C.KEYS).iterdir()) == ["r0-key.pem", "router-key.pem"]  # no CA key
+    assert private_keys_of(ca, tmp_path) == [], "the CA's private key is in the output"
     with pytest.raises(C.CertError, match="already has a CA"):
         C.write_certs(C.CertSettings(out=tmp_path, names=("r1",)))
     C.write_certs(C.CertSettings(out=tmp_path, names=("r1",), force=True))
-    assert ca.fingerprint(ca.signature_hash_algorithm) != x509.load_pem_x509_certificate(C.ca_paths(tmp_path)[0].read_bytes()).fingerprint(
+    assert ca.fingerprint(ca.signature_hash_algorithm) != x509.load_pem_x509_certificate(C.ca_cert_path(tmp_path).read_bytes()).fingerprint(
         ca.signature_hash_algorithm
     )
+
+
+def private_keys_of(cert, folder: Path) -> list[Path]:  # type: ignore[no-untyped-def]
+    """Every file under ``folder`` that holds ``cert``'s private key, whatever its name: a PEM private key whose public
+    half is the certificate's."""
+    from cryptography.hazmat.primitives import serialization
+
+    want = cert.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    found = []
+    for f in folder.rglob("*"):
+        if not f.is_file() or b"PRIVATE KEY" not in f.read_bytes():
+            continue
+        key = serialization.load_pem_private_key(f.read_bytes(), password=None)
+        if key.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo) == want:
+            found.append(f)
+    return found
+
+
+def test_the_ca_key_is_kept_only_where_asked_outside_the_output(tmp_path: Path) -> None:
+    from cryptography import x509
+
+    out, keep = tmp_path / "deployment", tmp_path / "vault" / "ca-key.pem"
+    with pytest.raises(C.CertError, match="outside the deployment"):
+        C.CertSettings(out=out, names=("r0",), ca_key=out / "keys" / "ca-key.pem")
+    files = C.write_certs(C.CertSettings(out=out, names=("r0",), ca_key=keep))
+    assert keep in files and stat.S_IMODE(keep.stat().st_mode) == 0o600 and stat.S_IMODE(keep.parent.stat().st_mode) == 0o700
+    ca = x509.load_pem_x509_certificate(C.ca_cert_path(out).read_bytes())
+    assert private_keys_of(ca, tmp_path) == [keep]  # the kept file is the CA's key, and no copy is in the output
+    # an earlier version's CA key inside a deployment goes when the deployment is made again
+    legacy = C.legacy_ca_key_path(out)
+    legacy.write_bytes(keep.read_bytes())
+    with pytest.raises(C.CertError, match="already has a CA"):
+        C.write_certs(C.CertSettings(out=out, names=("r0",)))
+    C.write_certs(C.CertSettings(out=out, names=("r0",), force=True))
+    assert not legacy.exists()
 
 
 def test_the_certs_command(tmp_path: Path) -> None:
     run = lambda *a: subprocess.run([*SWARM, "certs", "--out", str(tmp_path), *a], capture_output=True, text=True, timeout=60)  # noqa: E731
     r = run("--names", "router,simulator,r0", "--hosts", "router=router.lab")
     assert r.returncode == 0, r.stderr
-    assert sorted(p.name for p in (tmp_path / "keys").iterdir()) == ["ca-key.pem", "r0-key.pem", "router-key.pem", "simulator-key.pem"]
+    assert sorted(p.name for p in (tmp_path / "keys").iterdir()) == ["r0-key.pem", "router-key.pem", "simulator-key.pem"]
+    assert "the CA's private key discarded" in r.stdout
     r = run("--names", "r1")
     assert r.returncode == 2 and "already has a CA" in r.stderr and "--force" in r.stderr
     assert run("--names", "r/1").returncode == 2
+    r = run("--names", "r1", "--force", "--ca-key", str(tmp_path / "keys" / "ca.pem"))
+    assert r.returncode == 2 and "outside the deployment" in r.stderr and r.stderr.count("\n") == 1, r.stderr
 
 
 def test_secrets_are_private_and_the_acl_has_no_cross_robot_wildcard(tmp_path: Path) -> None:
+    from cryptography import x509
+
     w = A.write_secure_configs(tmp_path, "demo", ("r0", "r1"), services=A.WORLD_SERVICES, gateways=("r1",))
     for f in w.files:
         secret = f.name.endswith("-key.pem") or f.name == A.DICTIONARY or f.parent.name == A.CLIENTS
         assert stat.S_IMODE(f.stat().st_mode) == (0o600 if secret else 0o644), f
+    for folder in (tmp_path, tmp_path / C.KEYS, tmp_path / A.CLIENTS):  # each holds secrets: its listing is private too
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o700, folder
+    assert private_keys_of(x509.load_pem_x509_certificate(C.ca_cert_path(tmp_path).read_bytes()), tmp_path) == []
     lines = (tmp_path / A.DICTIONARY).read_text().splitlines()
     users = dict(line.split(":", 1) for line in lines)
     assert set(users) == set(w.identities) and len(set(users.values())) == len(users)
@@ -449,3 +562,22 @@ def test_shipped_deploy_secure_is_generated_and_holds_no_secret(tmp_path: Path) 
     assert not list(shipped.rglob("*.pem")) and not (shipped / A.DICTIONARY).exists()
     ignored = (shipped / ".gitignore").read_text().split()
     assert {"keys/", "certs/", "usrpwd.txt"} <= set(ignored)
+
+
+def test_the_secure_config_command_keeps_the_ca_key_only_where_asked(tmp_path: Path) -> None:
+    from cryptography import x509
+
+    out, vault = tmp_path / "deployment", tmp_path / "vault"
+    run = lambda *a: subprocess.run([*SWARM, "secure-config", "--out", str(out), "--robots", "2", *a], capture_output=True, text=True, timeout=60)  # noqa: E731
+    r = run("--ca-key", str(out / "ca-key.pem"))
+    assert r.returncode == 2 and "outside the deployment" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not C.ca_cert_path(out).exists()  # refused before anything was made
+    r = run("--template", "--ca-key", str(vault / "ca-key.pem"))
+    assert r.returncode == 2 and "--template makes no CA" in r.stderr, r.stderr
+    r = run("--ca-key", str(vault / "ca-key.pem"))
+    assert r.returncode == 0 and f"the CA's private key: {vault / 'ca-key.pem'}" in r.stdout, r.stderr
+    ca = x509.load_pem_x509_certificate(C.ca_cert_path(out).read_bytes())
+    assert private_keys_of(ca, out) == [] and private_keys_of(ca, vault) == [vault / "ca-key.pem"]
+    assert stat.S_IMODE((vault / "ca-key.pem").stat().st_mode) == 0o600
+    r = run("--force")
+    assert r.returncode == 0 and "the CA's private key: discarded" in r.stdout, r.stderr

@@ -17,7 +17,9 @@ DESCRIPTION = (
     "DIR/clients/NAME.json5 per identity (robot names for the agents, the service names, gateway-ROBOT). Run the router "
     "with zenohd -c DIR/router.json5 or swarm router --zenoh-config DIR/router.json5, and each process with its own "
     "file: swarm agent --robot r0 --zenoh-config DIR/clients/r0.json5 (the file's client mode stands unless --mode "
-    "is given). Keys, passwords and client configs are written with mode 0600. "
+    "is given). Keys, passwords and client configs are written with mode 0600, their folders (keys/, clients/ and DIR, "
+    "which holds usrpwd.txt) with mode 0700. The CA's private key is not written into DIR: it is discarded once every "
+    "certificate is signed, or kept with --ca-key FILE outside DIR. "
     "--template writes only what can be shipped (router.json5 and the client configs with a placeholder password)."
 )
 
@@ -78,6 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--days", type=positive_int, default=DEFAULT_DAYS, help=f"certificate validity [days] (default {DEFAULT_DAYS})")
     p.add_argument("--force", action="store_true", help="DIR already has a CA: replace everything (new CA, certificates, passwords)")
     p.add_argument("--template", action="store_true", help="only the shippable files: router.json5 and client configs with a placeholder password")
+    p.add_argument("--ca-key", metavar="FILE", help="keep the CA's private key in FILE (mode 0600; outside DIR); default: discard it after signing")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,16 +92,21 @@ def run(args: argparse.Namespace) -> int:
 
     from .common import CLIError
 
+    if args.template and args.ca_key:
+        raise CLIError("--template makes no CA: --ca-key has nothing to keep")
     out = writable_dir(Path(args.out))
     try:
         w = write_secure_configs(
             out, args.swarm, args.robots, args.connect, services=args.services, gateways=args.gateways, listen=args.listen or None,
             root=args.root, hosts=args.hosts, days=args.days, force=args.force, secrets_too=not args.template,
+            ca_key=Path(args.ca_key) if args.ca_key else None,
         )  # fmt: skip
     except CertError as exc:
         raise CLIError(str(exc)) from None
     what = "template (no keys, no passwords)" if args.template else "secure deployment"
     print(f"{what} of swarm {args.swarm} in {out}: router.json5, clients/ for {', '.join(w.identities)}")
+    if not args.template:
+        print(f"the CA's private key: {args.ca_key if args.ca_key else 'discarded (a new identity: generate the deployment again)'}")
     print(f"router: zenohd -c {out / 'router.json5'}   (or swarm router --zenoh-config {out / 'router.json5'})")
     print(f"e.g.    swarm agent --robot {args.robots[0]} --swarm {args.swarm} --zenoh-config {out / 'clients' / (args.robots[0] + '.json5')}")
     return 0

@@ -30,9 +30,19 @@ Files (under the output folder; ``root`` is where the services see that folder, 
 a container, since Zenoh resolves the paths in a config from the process's working directory)::
 
     router.json5            the router's config: TLS listener, mTLS, the usrpwd dictionary, access_control
-    clients/<name>.json5    each identity's client config (its password inside: mode 0600)
-    usrpwd.txt              the router's user:password dictionary (0600)
-    certs/, keys/           see services.ops.certs
+    clients/<name>.json5    each identity's client config (its password inside: mode 0600, folder 0700)
+    usrpwd.txt              the router's user:password dictionary (0600; so the folder itself is made 0700)
+    certs/, keys/           see services.ops.certs (no CA key: discarded after signing, or ``ca_key``, outside)
+
+What the router checks, and what it does not (Zenoh 1.10, read in its source): TLS accepts a client
+certificate signed by the CA (``enable_mtls``); usrpwd accepts a user:password pair of the dictionary
+(``zenoh-transport``, ``ext/auth/usrpwd.rs``); neither looks at the other, so r1's certificate with r0's
+password *authenticates*. The tie is made by the ACL: a subject is matched on the cartesian product of its
+properties (``zenoh/src/net/routing/interceptor/authorization.rs``: ``Subject::matches`` ANDs interface,
+cert CN, username, link protocol and zid), and each generated subject has one CN and one username, the
+same name. A mixed pair matches no subject, so the router applies the default permission, deny, to all
+its messages (``access_control.rs``: "did not match any configured ACL subject"): it opens a session that
+can publish, subscribe, declare and query nothing. ``tests/test_security.py`` proves that on both routers.
 
 Run a service with its identity: ``swarm agent --robot r0 --zenoh-config clients/r0.json5`` (the file's
 client mode stands unless ``--mode`` is given).
@@ -373,13 +383,15 @@ def write_secure_configs(
     days: int = C.DEFAULT_DAYS,
     force: bool = False,
     secrets_too: bool = True,
+    ca_key: Path | None = None,
 ) -> Written:
     """Everything a secure swarm needs, in ``out_dir``: certificates (a new CA), passwords, the router's config and
     one client config per identity. ``router_endpoint``: where the clients connect (its host goes into the
     router's certificate, with ``hosts``); ``listen``: the router's endpoints (default ``tls/0.0.0.0:<port>``);
     ``root``: ``out_dir`` as the services see it (default its absolute path). ``secrets_too=False`` writes only
     what can be shipped: the router's config and the client configs with a placeholder password (no
-    certificates, keys or dictionary)."""
+    certificates, keys or dictionary). The CA signs every certificate, then its private key is discarded, or
+    written to ``ca_key`` (outside ``out_dir``, refused inside): a deployment holds no key that signs."""
     sec = SwarmSecurity(swarm, tuple(robots), tuple(services), tuple(gateways))
     ids = [i.name for i in sec.identities()]
     out = Path(out_dir)
@@ -395,7 +407,7 @@ def write_secure_configs(
         if C.has_ca(out) and not force:
             raise C.CertError(f"{out} already has a CA: --force makes a new deployment (new CA, certificates and passwords)")
         router_hosts = tuple(h for h in _unique((host, *hosts)) if h != C.ROUTER)
-        cs = C.CertSettings(out=out, names=(C.ROUTER, *ids), days=days, hosts={C.ROUTER: router_hosts}, force=force)
+        cs = C.CertSettings(out=out, names=(C.ROUTER, *ids), days=days, hosts={C.ROUTER: router_hosts}, force=force, ca_key=ca_key)
         w.files += C.write_certs(cs)
         passwords = {name: secrets.token_urlsafe(24) for name in ids}
         dictionary = out / DICTIONARY
@@ -428,6 +440,4 @@ def write_secure_configs(
         else:
             C.write_public(path, text)
         w.files.append(path)
-    if secrets_too:
-        (out / CLIENTS).chmod(0o700)
     return w

@@ -12,8 +12,12 @@ Layout under the output folder (the one :mod:`services.ops.acl` reads)::
 
     certs/ca.pem            the CA's certificate: every process trusts it (root_ca_certificate)
     certs/<name>.pem        <name>'s certificate, signed by the CA
-    keys/ca-key.pem         the CA's private key (mode 0600): keep it off the robots
-    keys/<name>-key.pem     <name>'s private key (mode 0600)
+    keys/<name>-key.pem     <name>'s private key (mode 0600, in a folder of mode 0700)
+
+The CA's private key is never written there: the output folder is what the processes get, and none
+of them signs anything. By default it lives only in memory while the certificates are signed, then is
+discarded (a new identity means a new deployment: generate again); ``ca_key`` keeps it in a file the
+caller names, outside the output folder (mode 0600).
 
 Keys are ECDSA P-256 in PKCS#8 PEM (rustls reads them; fast to make). This is a *development* CA: one
 command, no passphrase, no revocation. A real deployment's CA lives elsewhere; the layout is the same.
@@ -56,6 +60,7 @@ class CertSettings:
     days: int = DEFAULT_DAYS
     hosts: dict[str, tuple[str, ...]] = field(default_factory=dict)  # name -> extra DNS names / IPs; the name becomes a server
     force: bool = False  # replace an existing CA (and so every certificate it signed)
+    ca_key: Path | None = None  # keep the new CA's private key here (outside ``out``); None: discard it once the certificates are signed
 
     def __post_init__(self) -> None:
         if not self.names:
@@ -73,6 +78,18 @@ class CertSettings:
                 check_host(h)
         if self.days < 1:
             raise CertError("--days must be at least 1")
+        if self.ca_key is not None:
+            check_outside(self.ca_key, self.out)
+
+
+def check_outside(ca_key: Path, out: Path) -> Path:
+    """``ca_key`` unless it lies inside ``out``: the CA's key never travels with the identities it signed."""
+    key, folder = ca_key.resolve(), out.resolve()
+    if key == folder or folder in key.parents:
+        raise CertError(f"--ca-key {ca_key} is inside {out}: keep the CA's private key outside the deployment (the processes get that folder)")
+    if key.is_dir():
+        raise CertError(f"--ca-key {ca_key} is a folder: give the file to write the CA's private key to")
+    return ca_key
 
 
 def check_identity(name: str) -> str:
@@ -94,8 +111,13 @@ def check_host(host: str) -> str:
     return host
 
 
-def ca_paths(out: Path) -> tuple[Path, Path]:
-    return out / CERTS / f"{CA_NAME}.pem", out / KEYS / f"{CA_NAME}-key.pem"
+def ca_cert_path(out: Path) -> Path:
+    return out / CERTS / f"{CA_NAME}.pem"
+
+
+def legacy_ca_key_path(out: Path) -> Path:
+    """Where earlier versions wrote the CA's private key, inside the deployment: removed when a deployment is made again."""
+    return out / KEYS / f"{CA_NAME}-key.pem"
 
 
 def cert_path(out: Path, name: str) -> Path:
@@ -106,9 +128,20 @@ def key_path(out: Path, name: str) -> Path:
     return out / KEYS / f"{name}-key.pem"
 
 
-def write_secret(path: Path, data: bytes) -> None:
-    """Write ``data`` readable by its owner only (0600, whatever the umask; an existing file is narrowed first)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+def private_dir(path: Path) -> Path:
+    """``path`` as a folder only its owner may list or enter (0700, whatever the umask; an existing one is narrowed)."""
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path.chmod(0o700)  # mkdir's mode is masked by the umask, and an existing folder keeps its own
+    return path
+
+
+def write_secret(path: Path, data: bytes, narrow_folder: bool = True) -> None:
+    """Write ``data`` readable by its owner only (0600, whatever the umask; an existing file is narrowed first)
+    into a folder of mode 0700 (created so, or with ``narrow_folder`` narrowed): a deployment's secrets and their
+    names are nobody else's. ``narrow_folder=False`` for a file the user placed (the CA's key): a missing folder is
+    made 0700, an existing one is the user's and keeps its mode."""
+    if narrow_folder or not path.parent.exists():
+        private_dir(path.parent)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     try:
         os.fchmod(fd, 0o600)
@@ -211,37 +244,31 @@ def _san(name: str, hosts: tuple[str, ...]) -> list[x509.GeneralName]:
     return out
 
 
-def load_ca(out: Path) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
-    cert_file, key_file = ca_paths(out)
-    try:
-        cert = x509.load_pem_x509_certificate(cert_file.read_bytes())
-        key = serialization.load_pem_private_key(key_file.read_bytes(), password=None)
-    except (OSError, ValueError) as exc:
-        raise CertError(f"cannot read the CA in {out} ({cert_file.name}, {key_file.name}): {exc}") from None
-    if not isinstance(key, ec.EllipticCurvePrivateKey):
-        raise CertError(f"{key_file}: not an EC key made by swarm certs")
-    return key, cert
-
-
 def has_ca(out: Path) -> bool:
-    cert_file, key_file = ca_paths(out)
-    return cert_file.exists() or key_file.exists()
+    return ca_cert_path(out).exists() or legacy_ca_key_path(out).exists()
 
 
 def write_certs(s: CertSettings, ca: tuple[ec.EllipticCurvePrivateKey, x509.Certificate] | None = None) -> list[Path]:
     """A new CA (refused over an existing one unless ``force``; or ``ca`` given: sign with it) and every name's key and
-    certificate; the files written."""
+    certificate; the files written. The new CA's private key goes to ``s.ca_key`` if given, else nowhere."""
     written: list[Path] = []
-    cert_file, key_file = ca_paths(s.out)
+    cert_file = ca_cert_path(s.out)
     if ca is None:
         if has_ca(s.out) and not s.force:
             raise CertError(
                 f"{s.out} already has a CA ({cert_file.relative_to(s.out)}): --force replaces it, and every certificate it signed must then be issued again"
             )
         ca = make_ca(s.days)
-        write_secret(key_file, _key_pem(ca[0]))
+        if s.ca_key is not None:  # first: a key that cannot be kept leaves no half-made deployment behind
+            try:
+                write_secret(s.ca_key, _key_pem(ca[0]), narrow_folder=False)
+            except OSError as exc:
+                raise CertError(f"--ca-key {s.ca_key}: cannot write it: {exc.strerror or exc}") from None
         write_public(cert_file, ca[1].public_bytes(serialization.Encoding.PEM))
-        written += [cert_file, key_file]
+        written.append(cert_file)
+        if s.ca_key is not None:
+            written.append(s.ca_key)
+        legacy_ca_key_path(s.out).unlink(missing_ok=True)  # an earlier version's CA key: the CA it belonged to is replaced
     ca_key, ca_cert = ca
     for name in s.names:
         server = name == ROUTER or name in s.hosts
@@ -249,7 +276,6 @@ def write_certs(s: CertSettings, ca: tuple[ec.EllipticCurvePrivateKey, x509.Cert
         write_secret(key_path(s.out, name), _key_pem(key))
         write_public(cert_path(s.out, name), cert.public_bytes(serialization.Encoding.PEM))
         written += [cert_path(s.out, name), key_path(s.out, name)]
-    (s.out / KEYS).chmod(0o700)
     return written
 
 
