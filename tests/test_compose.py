@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import stat
 import subprocess
 import sys
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
 import yaml
 
 from services.config.scenario import decode_scenario
 
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+REPO = Path(__file__).resolve().parents[1]
+DEPLOY = REPO / "deploy"
 SWARM = [sys.executable, "-m", "services.cli"]
+USER_UID = 1000  # the unprivileged user a root-run suite becomes for `swarm compose` (setpriv: no account needed)
+IMAGE_UID = 10001  # the images' user (deploy/Dockerfile)
 
 
 def generate(tmp_path: Path, *flags: str) -> dict:
@@ -128,3 +137,83 @@ def test_agents_per_process_one_container_per_group_of_robots_checked_robot_by_r
     for flags, needle in ((["--agents-per-process", "2", "--secure"], "--secure"), (["--agents-per-process", "3", "--hosts", "3"], "agent containers (2)")):
         p = subprocess.run([*SWARM, "compose", "--robots", "5", "--out", str(tmp_path / "x"), *flags], capture_output=True, text=True, timeout=60)
         assert p.returncode == 2 and needle in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+# ---------------------------------------------------------------- --secure: whose files, which modes
+
+
+def as_user_command(uid: int) -> list[str]:
+    """Run what follows as ``uid`` (group ``uid``, no supplementary groups): root's way of being a lab operator."""
+    return ["setpriv", f"--reuid={uid}", f"--regid={uid}", "--clear-groups"]
+
+
+@pytest.fixture(params=["root", "user"])
+def secure_run(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Path, int, str | None]]:
+    """``swarm compose --secure --record --robots 3`` run by root or by an unprivileged user: (its output, the uid
+    that must own the secrets, the compose file's ``user``). A root-run suite drops to uid 1000 for "user" (in a
+    folder of /tmp that uid owns); a user-run suite is "user" itself, and cannot be root."""
+    as_root = os.geteuid() == 0
+    if request.param == "root":
+        if not as_root:
+            pytest.skip(f"the root case needs root; this suite runs as uid {os.geteuid()}")
+        head, base, owner, user = [], tmp_path, IMAGE_UID, None
+    elif as_root:
+        base = Path(tempfile.mkdtemp(prefix="swarm-compose-user-"))
+        os.chown(base, USER_UID, USER_UID)
+        head, owner, user = as_user_command(USER_UID), USER_UID, f"{USER_UID}:{USER_UID}"
+    else:
+        head, base, owner, user = [], tmp_path, os.geteuid(), f"{os.geteuid()}:{os.getegid()}"
+    out = base / "run"
+    try:
+        p = subprocess.run([*head, *SWARM, "compose", "--out", str(out), "--robots", "3", "--secure", "--record"],
+                           capture_output=True, text=True, timeout=60, cwd=REPO)  # fmt: skip
+        assert p.returncode == 0, p.stderr
+        yield out, owner, user
+    finally:
+        if base != tmp_path:
+            shutil.rmtree(base)
+
+
+def holders_of_the_key_of(cert_file: Path, folder: Path) -> list[Path]:
+    """Every file under ``folder`` holding the private key of the certificate in ``cert_file``, whatever its name."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    spki = (serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    want = x509.load_pem_x509_certificate(cert_file.read_bytes()).public_key().public_bytes(*spki)
+    return [f for f in folder.rglob("*") if f.is_file() and b"PRIVATE KEY" in f.read_bytes()
+            and serialization.load_pem_private_key(f.read_bytes(), password=None).public_key().public_bytes(*spki) == want]  # fmt: skip
+
+
+def test_secure_secrets_are_0600_in_0700_folders_owned_by_the_containers_user(secure_run: tuple[Path, int, str | None]) -> None:
+    out, owner, user = secure_run
+    secure = out / "compose-config" / "secure"
+    identities = ["router", "simulator", "recorder", "status", "r0", "r1", "r2"]
+    secrets = [secure / "usrpwd.txt", *(secure / "keys" / f"{n}-key.pem" for n in identities),
+               *(secure / "clients" / f"{n}.json5" for n in identities if n != "router")]  # fmt: skip
+    assert sorted(p.name for p in (secure / "keys").iterdir()) == sorted(f"{n}-key.pem" for n in identities)
+    for f in secrets:
+        st = f.stat()
+        assert (stat.S_IMODE(st.st_mode), st.st_uid) == (0o600, owner), (f, oct(st.st_mode), st.st_uid)
+    for d in (secure, secure / "keys", secure / "clients"):
+        st = d.stat()
+        assert (stat.S_IMODE(st.st_mode), st.st_uid) == (0o700, owner), (d, oct(st.st_mode), st.st_uid)
+    # nothing else is readable by another user but what is public: certificates, configs without a password, the compose file
+    public = {"compose.yaml", "compose-config/scenario.toml", "compose-config/router.json5", "compose-config/secure/router.json5",
+              *(f"compose-config/secure/certs/{n}.pem" for n in ["ca", *identities])}  # fmt: skip
+    shared = {str(f.relative_to(out)) for f in out.rglob("*") if f.is_file() and f.stat().st_mode & 0o044}
+    assert shared == public, sorted(shared ^ public)
+    assert holders_of_the_key_of(secure / "certs" / "ca.pem", out) == [], "the CA's private key is in the deployment"
+    rec = (out / "recordings").stat()
+    assert (stat.S_IMODE(rec.st_mode), rec.st_uid) == (0o755, owner)  # the recorder's, written by no one else
+    # the containers run as the owner (a user's run) or as the images' user (root's run), and mount their own secrets only
+    services = yaml.safe_load((out / "compose.yaml").read_text())["services"]
+    assert {name: svc.get("user") for name, svc in services.items()} == dict.fromkeys(services, user)
+    for name, svc in services.items():
+        identity = {"router": "router", "simulator": "simulator", "recorder": "recorder"}.get(name, name.removeprefix("agent-"))
+        mounted = {m["target"].removeprefix("/config/secure/") for m in svc["volumes"] if "/secure/" in m["target"]}
+        own = {f"keys/{identity}-key.pem", f"certs/{identity}.pem", "usrpwd.txt" if identity == "router" else f"clients/{identity}.json5"}
+        status = {"keys/status-key.pem", "certs/status.pem", "clients/status.json5"}
+        assert mounted == own | status | {"certs/ca.pem"} | ({"router.json5"} if identity == "router" else set()), (name, sorted(mounted))
+        for m in svc["volumes"]:
+            assert (out / m["source"]).exists(), (name, m["source"])

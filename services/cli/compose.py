@@ -14,7 +14,11 @@ DESCRIPTION = (
     "the simulator, agents r0..rN-1 each in its own container, and with --record the recorder writing "
     "OUT/recordings/run.mcap; health checks by swarm status, restart policies (router and agents come back after a "
     "crash; the simulator's exit ends the run). Run it with: docker compose up --exit-code-from simulator "
-    "(docker-compose works too). The image comes from make image."
+    "(docker-compose works too). The image comes from make image. With --secure, OUT/compose-config/secure/ holds "
+    "a certificate, a key and a password per process (swarm secure-config), mode 0600 in folders of mode 0700 (the CA's "
+    "key is discarded after signing); each container mounts only its own identity's files and the read-only status "
+    "identity of its health check. Run by root, the files are given to the images' user (uid 10001); run by another "
+    "user, they stay that user's and every container runs as that user."
 )
 
 
@@ -29,7 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="(default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="real-time clocks instead of lockstep")
     p.add_argument("--record", action="store_true", help="add the recorder: OUT/recordings/run.mcap")
-    p.add_argument("--secure", action="store_true", help="TLS, authentication and access control (not available yet)")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS, a password per process and the generated access rules (default deny); one robot per agent container, one host")  # fmt: skip
     p.add_argument("--hosts", type=positive_int, default=1,
                    help="spread the swarm over H hosts (H Docker networks): a router per host, linked to the first; agents alternate")  # fmt: skip
     p.add_argument("--agents-per-process", type=positive_int, default=1, metavar="K",

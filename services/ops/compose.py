@@ -11,11 +11,22 @@ restarted agent rejoins; the simulator rides out a router outage), the simulator
 
 The file works with ``docker compose`` (v2) and ``docker-compose`` (1.27 and later): the Compose
 Specification without a ``version`` key, long-form ``depends_on`` with conditions.
+
+``secure``: every process is an identity (services.ops.acl) and its container bind-mounts only that
+identity's files (and the read-only ``status`` identity of the health checks). The keys, the password
+dictionary and the client configs are mode 0600 in folders of mode 0700, for any user; the CA signs and is
+discarded (no key that signs is in the deployment). Who may read them: written by root, they are given to
+the images' user (uid 10001) as before; written by anyone else, they stay that user's and every container
+runs as that user (``user: UID:GID``), so nothing needs to be readable by a second account. The images
+run under any uid: nothing writes under their home; the recorder writes the bind-mounted ``recordings/``,
+owned by the same user.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import os
+import re
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -51,6 +62,9 @@ class ComposeSettings:
     hosts: int = 1
     # K > 1: one agent container per K robots (an agent host: their agents in one process)
     agents_per_process: int = 1
+    # "UID:GID" every container runs as; None: the images' own user (uid 10001). write_compose sets it for a
+    # --secure swarm written by a user other than root: the 0600 secrets are that user's, and stay so
+    user: str | None = None
 
     def __post_init__(self) -> None:
         if self.agents_per_process < 1:
@@ -65,6 +79,15 @@ class ComposeSettings:
             raise ValueError(f"router must be one of {', '.join(ROUTERS)}, not {self.router!r}")
         if self.secure and self.hosts > 1:
             raise ValueError("--secure spans one host for now: the linked routers' credentials and rules are not generated")
+        if self.user is not None and not re.fullmatch(r"\d+:\d+", self.user):
+            raise ValueError(f"user must be UID:GID (numbers), not {self.user!r}")
+
+    def owner(self) -> tuple[int, int]:
+        """(uid, gid) the containers run as: ``user``, or the images' own."""
+        if self.user is None:
+            return CONTAINER_UID, CONTAINER_UID
+        uid, gid = self.user.split(":")
+        return int(uid), int(gid)
 
 
 def router_config(connect: str | None = None) -> str:
@@ -207,6 +230,9 @@ def compose_document(s: ComposeSettings) -> dict:
             "healthcheck": check(*(f"{r}/agent" for r in robots), host=h),
             "stop_grace_period": "10s",
         }, h, router_ready)  # fmt: skip
+    if s.user is not None:
+        for svc in services.values():
+            svc["user"] = s.user
     doc: dict = {"services": services}  # no top-level name: docker-compose 1.x refuses it (the project is the folder, or -p)
     if multi:
         doc["networks"] = {**{f"host{k}": {} for k in range(s.hosts)}, "link": {}}
@@ -214,28 +240,29 @@ def compose_document(s: ComposeSettings) -> dict:
 
 
 def _write_secure(s: ComposeSettings, where: Path) -> list[Path]:
-    """A fresh CA, a certificate and a password per identity, the router's rules (from the robot list) and
-    client configs, as the containers see them under /config/secure; readable by the containers' user."""
-    import os
-
+    """A fresh CA (discarded once it has signed), a certificate and a password per identity, the router's rules
+    (from the robot list) and client configs, as the containers see them under /config/secure; secrets 0600 in
+    0700 folders, owned by the user the containers run as."""
     from services.ops.acl import write_secure_configs
 
     names = s.scenario.robot_names()
     services = ("simulator", "status", *(("recorder",) if s.record else ()))
     written = write_secure_configs(where, s.swarm, names, f"tls/router:{ROUTER_PORT}", services=services, root=f"/config/{SECURE}", force=True)
-    # the keys and passwords are the host user's, mode 0600; the containers run as uid 10001
-    if os.geteuid() == 0:
+    if os.geteuid() == 0:  # root reads them anyway; the containers' user must own them (uid 10001 unless told)
+        uid, gid = s.owner()
         for path in [where, *where.rglob("*")]:
-            os.chown(path, CONTAINER_UID, CONTAINER_UID)
-    else:
-        for path in where.rglob("*"):
-            if path.is_file():
-                path.chmod(0o644)  # a development deployment on one host: a real one hands out each secret alone
+            os.chown(path, uid, gid)
     return list(written.files)
 
 
 def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
     """Write ``compose.yaml``, ``compose-config/`` (and ``recordings/``) into ``out``; the files written."""
+    if s.secure and os.geteuid() != 0:
+        # a user cannot give files to uid 10001, and must not make them readable by all: the containers run as that user
+        if s.user is None:
+            s = replace(s, user=f"{os.geteuid()}:{os.getegid()}")
+        elif s.owner()[0] != os.geteuid():
+            raise ValueError(f"--secure written by uid {os.geteuid()}: the containers must run as that uid to read its 0600 secrets, not as {s.user}")
     out.mkdir(parents=True, exist_ok=True)
     cfg = out / CONFIG_DIR
     cfg.mkdir(exist_ok=True)
@@ -250,7 +277,12 @@ def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
     if s.record:
         rec = out / RECORDINGS
         rec.mkdir(exist_ok=True)
-        rec.chmod(0o777)  # the containers' user (uid 10001) writes here, whoever owns the folder on the host
+        if not s.secure:
+            rec.chmod(0o777)  # the containers' user (uid 10001) writes here, whoever owns the folder on the host
+        else:  # the recorder's user owns the folder (by root: given to it; by a user: it runs as that user), nobody else writes
+            rec.chmod(0o755)
+            if os.geteuid() == 0:
+                os.chown(rec, *s.owner())
         written.append(rec)
     if s.secure:
         written += _write_secure(s, cfg / SECURE)
@@ -261,8 +293,9 @@ def write_compose(s: ComposeSettings, out: Path) -> list[Path]:
         + (f", {s.agents_per_process} robots' agents per container" if s.agents_per_process > 1 else "")
         + (f", {s.hosts} hosts: a router per host's network, linked over 'link'" if s.hosts > 1 else "")
         + "), generated by swarm compose.\n"
-        f"#   docker compose up --exit-code-from simulator      (or docker-compose up --exit-code-from simulator)\n"
-        f"# The image: make image (tags {s.image}).\n"
+        + "#   docker compose up --exit-code-from simulator      (or docker-compose up --exit-code-from simulator)\n"
+        + f"# The image: make image (tags {s.image}).\n"
+        + (f"# Every container runs as {s.user}: the owner of compose-config/secure (keys and passwords mode 0600).\n" if s.user else "")
     )
     path = out / "compose.yaml"
     path.write_text(header + yaml.dump(doc, Dumper=_Dumper, sort_keys=False, default_flow_style=None, width=120))
