@@ -5,15 +5,22 @@ simulator`` (or ``docker-compose``) as a user would, injects its fault by killin
 process from the host (a crash: the restart policy applies, as it does not to ``docker kill``), reads
 the recording back on the host, and takes the project down; no container is left behind. Without a
 Docker engine the tests skip, except under CI=true, where that fails.
+
+A fault is injected once the run is under way, seen on the bus (``swarm status`` in the simulator's
+container shows the robots' twists flowing through the router), never after a guessed sleep; the only
+sleep left is a partition's length, which is the fault itself.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -22,9 +29,10 @@ import numpy as np
 import pytest
 
 from services.record.mcap_io import read_records
-from tests.docker_env import IMAGE, docker, in_ci
+from tests.docker_env import IMAGE, ROOT, docker, in_ci
 
 SWARM = [sys.executable, "-m", "services.cli"]
+USER_UID = 1000  # the unprivileged author of a compose file when the suite runs as root (setpriv: no account needed)
 
 
 def compose_cli() -> list[str]:
@@ -39,13 +47,27 @@ def compose_cli() -> list[str]:
 
 
 class Project:
-    """One compose project of a test: generated, brought up in the background, taken down at the end."""
+    """One compose project of a test: generated, brought up in the background, taken down at the end.
 
-    def __init__(self, tmp_path: Path, *flags: str) -> None:
-        self.dir = tmp_path / "swarm"
+    ``author``: the uid that runs ``swarm compose`` (None: this process). Another uid (a root-run suite
+    becoming an unprivileged user) writes into a folder of /tmp it owns; ``docker compose`` itself runs as
+    this process, as a user in the docker group would."""
+
+    def __init__(self, tmp_path: Path, *flags: str, author: int | None = None) -> None:
+        self.base = tmp_path
+        head: list[str] = []
+        if author is not None and author != os.geteuid():
+            self.base = Path(tempfile.mkdtemp(prefix="swarm-compose-user-"))
+            os.chown(self.base, author, author)
+            head = ["setpriv", f"--reuid={author}", f"--regid={author}", "--clear-groups"]
+        self.dir = self.base / "swarm"
         self.name = f"swarmtest{uuid.uuid4().hex[:8]}"
         self.cli = compose_cli()
-        p = subprocess.run([*SWARM, "compose", "--out", str(self.dir), "--swarm", self.name, *flags], capture_output=True, text=True, timeout=60)
+        self.secure = "--secure" in flags
+        p = subprocess.run([*head, *SWARM, "compose", "--out", str(self.dir), "--swarm", self.name, *flags],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        if p.returncode != 0 and self.base != tmp_path:
+            shutil.rmtree(self.base)  # never brought up, so down() will not remove it
         assert p.returncode == 0, p.stderr
         self.log = self.dir / "up.log"
         self.proc: subprocess.Popen | None = None
@@ -70,6 +92,32 @@ class Project:
 
     def text(self) -> str:
         return self.log.read_text() if self.log.exists() else ""
+
+    def twists(self, router: str = "router") -> dict[str, float]:
+        """Each robot's cmd_vel rate [Hz] through ``router`` over 1 s, as ``swarm status`` in the simulator's
+        container sees it (its image has the command, zenohd's does not; with --secure, as the status identity)."""
+        (sim,) = self.containers("simulator")
+        where = ["--zenoh-config", "/config/secure/clients/status.json5"] if self.secure else ["--connect", f"tcp/{router}:7447"]
+        out = docker("exec", sim, "swarm", "status", *where, "--swarm", self.name, "--window", "1", timeout=60).stdout
+        lines = out.splitlines()
+        head = next((re.split(r"\s{2,}", ln.strip()) for ln in lines if ln.startswith("swarm ")), None)
+        if head is None or "cmd_vel" not in head:
+            return {}
+        col, robot = head.index("cmd_vel"), head.index("robot")
+        rows = [re.split(r"\s{2,}", ln.strip()) for ln in lines if ln.startswith(f"{self.name} ")]
+        return {r[robot]: float(r[col].split()[0]) for r in rows if len(r) == len(head) and r[col] != "-"}
+
+    def wait_twists(self, robots: list[str], timeout: float, router: str = "router") -> dict[str, float]:
+        """Until every robot's twists flow through ``router`` (the run is under way there); their rates."""
+        deadline = time.monotonic() + timeout
+        rates: dict[str, float] = {}
+        while time.monotonic() < deadline:
+            if self.proc is not None and self.proc.poll() is not None:
+                break
+            rates = self.twists(router)  # each look listens 1 s on the bus: the poll's own pace
+            if all(rates.get(r, 0.0) > 0 for r in robots):
+                return rates
+        pytest.fail(f"twists of {', '.join(robots)} not flowing through {router} within {timeout:g} s (last seen {rates}):\n{self.text()[-6000:]}")
 
     def wait_for(self, needle: str, timeout: float) -> float:
         """Wait until ``needle`` appears in the compose output; the wall time it was seen."""
@@ -111,6 +159,8 @@ class Project:
             self._out.close()
         self.compose("down", "--volumes", "--remove-orphans", "--timeout", "10", timeout=180)
         left = self.containers()
+        if self.base.name.startswith("swarm-compose-user-"):  # the unprivileged author's folder in /tmp, not pytest's
+            shutil.rmtree(self.base)
         assert left == [], f"containers left behind: {left}"
 
 
@@ -118,8 +168,8 @@ class Project:
 def project(image, tmp_path: Path):
     made: list[Project] = []
 
-    def make(*flags: str) -> Project:
-        made.append(Project(tmp_path, *flags))
+    def make(*flags: str, author: int | None = None) -> Project:
+        made.append(Project(tmp_path, *flags, author=author))
         return made[-1]
 
     try:
@@ -167,7 +217,7 @@ def test_the_router_killed_mid_run_comes_back_and_the_run_resumes(project, capsy
     p = project("--robots", "4", "--duration", "200")
     p.up()
     p.wait_for("all 4 agents are up", 180)
-    time.sleep(3.0)
+    p.wait_twists(["r0", "r1", "r2", "r3"], 120)  # mid-run: the agents' twists flow through the router
     os.kill(p.host_pid("router"), signal.SIGKILL)  # a crash: the restart policy brings it back
     killed = time.time()
     rc = p.wait(400)
@@ -184,7 +234,7 @@ def test_an_agent_killed_stops_its_robot_and_its_restarted_container_rejoins(pro
     p = project("--robots", "4", "--record", "--duration", "200")
     p.up()
     p.wait_for("all 4 agents are up", 180)
-    time.sleep(3.0)
+    p.wait_twists(["r0", "r1", "r2", "r3"], 120)  # mid-run: r2 drives, and so do the others
     os.kill(p.host_pid("agent-r2"), signal.SIGKILL)
     killed = time.time()
     back = p.wait_for("agent r2 rejoined", 120)
@@ -213,13 +263,13 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     p = project("--robots", "4", "--hosts", "2", "--realtime", "--record", "--duration", "30", "--router", router)
     p.up()
     p.wait_for("all 4 agents are up", 180)
-    time.sleep(2.0)
+    p.wait_twists(["r0", "r1", "r2", "r3"], 120, router="router-0")  # r1's and r3's cross the link to the simulator's host
     (router1,) = p.containers("router-1")
     link = f"{p.name}_link"  # compose names a project's networks <project>_<network>, v1 and v2 alike
     cut = time.time()
     out = docker("network", "disconnect", link, router1)
     assert out.returncode == 0, out.stderr
-    time.sleep(5.0)
+    time.sleep(5.0)  # the fault itself: the partition lasts 5 s
     healed = time.time()
     out = docker("network", "connect", link, router1)
     assert out.returncode == 0, out.stderr
@@ -244,10 +294,17 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
               f"RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m")
 
 
-def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, image, tmp_path: Path, capsys) -> None:
+@pytest.mark.parametrize("author", ["root", "user"])
+def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, image, tmp_path: Path, capsys, author: str) -> None:
     """--secure: mutual TLS, a password per identity and the generated access rules; the swarm still
-    converges, and a container without the swarm's credentials on the same network gets nowhere."""
-    p = project("--robots", "4", "--record", "--duration", "200", "--secure")
+    converges, and a container without the swarm's credentials on the same network gets nowhere. Written
+    by root, the secrets are the images' user's (uid 10001); written by an unprivileged user (uid 1000 from
+    a root-run suite), they stay that user's, mode 0600 in 0700 folders, and every container runs as that
+    user: the agent reads its own key, the recorder writes the recording as that user."""
+    if author == "root" and os.geteuid() != 0:
+        pytest.skip(f"the root case needs root; this suite runs as uid {os.geteuid()}")
+    uid = 10001 if author == "root" else (USER_UID if os.geteuid() == 0 else os.geteuid())
+    p = project("--robots", "4", "--record", "--duration", "200", "--secure", author=None if author == "root" else uid)
     p.up()
     p.wait_for("all 4 agents are up", 180)
     network = f"{p.name}_default"
@@ -257,14 +314,22 @@ def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, im
     finally:
         docker("rm", "--force", stranger)
     assert plain.returncode == 1 and "cannot open a zenoh client session" in plain.stdout, plain.stdout + plain.stderr
-    # inside robot r0's container: its own key and the read-only status identity's, nobody else's
+    # inside robot r0's container: its own key and the read-only status identity's, nobody else's, as the containers' user
     (agent0,) = p.containers("agent-r0")
     for folder, own in (("keys", ["r0-key.pem", "status-key.pem"]), ("clients", ["r0.json5", "status.json5"])):
         seen = docker("exec", agent0, "ls", f"/config/secure/{folder}")
         assert seen.returncode == 0 and sorted(seen.stdout.split()) == own, seen.stdout + seen.stderr
+    who = docker("exec", agent0, "stat", "-c", "%a %u", "/config/secure/keys/r0-key.pem", "/config/secure/clients/r0.json5")
+    me = docker("exec", agent0, "id", "-u")
+    assert who.stdout.split("\n")[:2] == [f"600 {uid}"] * 2 and me.stdout.strip() == str(uid), who.stdout + who.stderr + me.stdout
     rc = p.wait(400)
     assert rc == 0, p.text()[-6000:]
-    rmse = analyze(p.dir / "recordings" / "run.mcap", tmp_path / "analysis")
+    recording = p.dir / "recordings" / "run.mcap"
+    assert recording.stat().st_uid == uid  # the recorder ran as the secrets' owner
+    key = p.dir / "compose-config" / "secure" / "keys" / "r0-key.pem"
+    assert (stat.S_IMODE(key.stat().st_mode), key.stat().st_uid) == (0o600, uid)
+    rmse = analyze(recording, tmp_path / "analysis")
     assert rmse[-1, 1] < 0.3, f"final RMSE {rmse[-1, 1]:.2f} m"
     with capsys.disabled():
-        print(f"\nsecure compose swarm of 4: RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m; a plain-tcp stranger refused")
+        print(f"\nsecure compose swarm of 4 written by {author} (containers as uid {uid}): RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m; "
+              "a plain-tcp stranger refused")
