@@ -162,14 +162,19 @@ class Inbox:
 ROUNDS = 10
 
 
-def exchange(allowed: Callable[[], None], inbox: Inbox, key: str, *forged: Callable[[], None], rounds: int = ROUNDS) -> None:
+def exchange(allowed: Callable[[], None], inbox: Inbox, key: str, *forged: Callable[[], None], payload: bytes | None = None,
+             rounds: int = ROUNDS) -> None:  # fmt: skip
     """``rounds`` rounds of every ``forged`` send, then the ``allowed`` one (its route already matched); returns once
-    ``inbox`` holds all ``rounds`` allowed messages on ``key``: the last one left after every forged one."""
+    ``inbox`` holds all ``rounds`` allowed messages on ``key`` (by ``payload`` too, where a forged one shares the key):
+    the last one left after every forged one."""
     for _ in range(rounds):
         for f in forged:
             f()
         allowed()
-    inbox.wait(f"{rounds} allowed messages on {key}", lambda: inbox.keys[key] >= rounds)
+    if payload is None:
+        inbox.wait(f"{rounds} allowed messages on {key}", lambda: inbox.keys[key] >= rounds)
+    else:
+        inbox.wait(f"{rounds} allowed {payload!r} on {key}", lambda: inbox.payloads[payload] >= rounds)
 
 
 # ---------------------------------------------------------------- authentication
@@ -324,7 +329,7 @@ def test_a_certificate_with_another_identitys_password_opens_a_session_that_can_
         for _ in range(ROUNDS):
             forged.put(b"forged")
             chimera.put(f"swarm/{S}/r0/cmd_vel", b"forged", congestion_control=BLOCK)
-        exchange(lambda: own.put(b"mine"), cmds, f"swarm/{S}/r0/cmd_vel")
+        exchange(lambda: own.put(b"mine"), cmds, f"swarm/{S}/r0/cmd_vel", payload=b"mine")
         assert cmds.payloads[b"forged"] == 0 and cmds.payloads[b"mine"] == ROUNDS, cmds.payloads
 
         # receive r0's obs: r0 gets every reading, the chimera none, on the exact key or on everything
