@@ -6,10 +6,11 @@ robots r0..r2; the clients are in-process sessions opened from the generated cli
 or the ``make zenohd`` build; missing, its cases skip (fail with CI=true).
 
 No test sleeps for the bus to settle: a publisher first waits until the router has told it of the subscriber
-(``wait_until_matched``), and a test that shows a forbidden message goes nowhere ends when the *allowed* message
-sent after every forbidden one has arrived. Where both travel the same path (one client's session to the router
-to one subscriber's session: Zenoh keeps a reliable priority's messages in order along it), a forbidden message
-let through would have arrived first.
+(``wait_until_matched``), and a test that shows a forbidden message goes nowhere ends on an event that a forbidden
+message let through would have preceded: the *allowed* message sent after every forbidden one arriving along the
+same path (one client's session to the router to one subscriber's session: Zenoh keeps a reliable priority's
+messages in order along it), or a round trip of the forbidden party's own session through the router (a refused
+query's final: see ``data_round_trip``).
 """
 
 from __future__ import annotations
@@ -177,6 +178,28 @@ def exchange(allowed: Callable[[], None], inbox: Inbox, key: str, *forged: Calla
         inbox.wait(f"{rounds} allowed {payload!r} on {key}", lambda: inbox.payloads[payload] >= rounds)
 
 
+# Round trips through the router on one session's own link, for a session the ACL refuses something. Zenoh 1.10's
+# router answers a request or an interest its ingress ACL drops with a final at once (zenoh/src/net/primitives/demux.rs:
+# "we need to send response final / declare final to avoid timeout"), in the order it handles that session's messages.
+# A query (a request) travels at the data's priority (Data) and its final comes back at the same one; a liveliness
+# query (an interest) at Control, with declarations (tokens, subscriptions). Each lane keeps its order both ways, so
+# once the round trip returns, the router has handled everything the session sent before it on that lane, and the
+# session has been handed everything the router routed to it before. A timeout would be an error reply: `== []` is a final.
+
+
+def data_round_trip(session: zenoh.Session) -> None:
+    """No identity may query: the router refuses this get and answers with its final (Data lane)."""
+    replies = list(session.get(f"swarm/{S}/round-trip", timeout=DEADLINE))
+    assert replies == [], f"a query nobody may make got {replies}"
+
+
+def control_round_trip(session: zenoh.Session, key: str = f"swarm/{S}/round-trip/alive/none") -> list[str]:
+    """A liveliness query (Control lane) on a key no token has: the router answers or refuses it at once; the keys."""
+    replies = list(session.liveliness().get(key, timeout=DEADLINE))
+    assert all(r.ok for r in replies), f"the liveliness query failed: {replies}"
+    return [str(r.ok.key_expr) for r in replies]
+
+
 # ---------------------------------------------------------------- authentication
 
 
@@ -292,8 +315,9 @@ def test_an_agent_reads_only_its_own_readings(secure: Secure) -> None:
         ]
         pub = sim.declare_publisher(f"swarm/{S}/r2/obs", congestion_control=BLOCK)
         wait_until_matched(pub)
-        # the router routes each reading to every subscriber it let through in one step: r2's copy is the spies' bound
+        # r2's copies arriving say the readings were routed; r1's round trip after that bounds what reached r1
         exchange(lambda: pub.put(b"reading"), own2, f"swarm/{S}/r2/obs")
+        data_round_trip(r1)  # and a reading routed to r1 would have been handed over before this final
         assert own2.count() == ROUNDS
         assert spy_exact.count() == spy_wild.count() == spy_all.count() == 0, (spy_exact.keys, spy_wild.keys, spy_all.keys)
         for s in subs:
@@ -322,48 +346,55 @@ def test_a_certificate_with_another_identitys_password_opens_a_session_that_can_
         # publish r0's cmd_vel: never told of the simulator's subscriber, and what it sends reaches nobody
         cmds = Inbox()
         subs = [sim.declare_subscriber(f"swarm/{S}/r0/cmd_vel", cmds)]
-        forged = chimera.declare_publisher(f"swarm/{S}/r0/cmd_vel", congestion_control=BLOCK)
         own = r0.declare_publisher(f"swarm/{S}/r0/cmd_vel", congestion_control=BLOCK)
-        wait_until_matched(own)
-        assert not forged.matching_status.matching  # the router declares no subscriber to it (egress denied)
+        wait_until_matched(own)  # the simulator's subscription is at the router
+        forged = chimera.declare_publisher(f"swarm/{S}/r0/cmd_vel", congestion_control=BLOCK)
+        control_round_trip(chimera)  # the router has answered the publisher's interest: it declared no subscriber to it
+        assert not forged.matching_status.matching
         for _ in range(ROUNDS):
             forged.put(b"forged")
-            chimera.put(f"swarm/{S}/r0/cmd_vel", b"forged", congestion_control=BLOCK)
-        exchange(lambda: own.put(b"mine"), cmds, f"swarm/{S}/r0/cmd_vel", payload=b"mine")
+            chimera.put(f"swarm/{S}/r0/cmd_vel", b"forged", congestion_control=BLOCK)  # without a publisher, too
+        data_round_trip(chimera)  # every forged put the client sent has been handled: one let through is queued to the simulator
+        exchange(lambda: own.put(b"mine"), cmds, f"swarm/{S}/r0/cmd_vel", payload=b"mine")  # queued behind it
         assert cmds.payloads[b"forged"] == 0 and cmds.payloads[b"mine"] == ROUNDS, cmds.payloads
 
         # receive r0's obs: r0 gets every reading, the chimera none, on the exact key or on everything
         got0, spy = Inbox(), Inbox()
         subs += [r0.declare_subscriber(f"swarm/{S}/r0/obs", got0), chimera.declare_subscriber(f"swarm/{S}/r0/obs", spy),
                  chimera.declare_subscriber("**", spy)]  # fmt: skip
+        control_round_trip(chimera)  # its subscriptions have reached the router (and been refused)
         obs = sim.declare_publisher(f"swarm/{S}/r0/obs", congestion_control=BLOCK)
         wait_until_matched(obs)
         exchange(lambda: obs.put(b"reading"), got0, f"swarm/{S}/r0/obs")
+        data_round_trip(chimera)  # a reading routed to it would have been handed over before this final
         assert spy.count() == 0, spy.keys
 
-        # declare r0's agent token: nobody sees it; r1's own token, declared after it, is seen, then r0's own
+        # declare r0's agent token: nobody sees it or finds it; r0's own token, declared after, is seen
+        agent0 = f"swarm/{S}/r0/alive/agent"
         alive = Inbox()
         watch = [sim.liveliness().declare_subscriber(f"swarm/{S}/*/alive/agent", alive, history=True)]
-        forged_token = chimera.liveliness().declare_token(f"swarm/{S}/r0/alive/agent")
+        control_round_trip(sim)  # the simulator's watch is at the router
+        forged_token = chimera.liveliness().declare_token(agent0)
+        assert control_round_trip(chimera, agent0) == [agent0]  # its own session answers for its own token, locally
+        # ... and the router has handled the declaration: passed on, it would be queued to the simulator already
         tokens = [r1.liveliness().declare_token(f"swarm/{S}/r1/alive/agent")]
         alive.wait("r1's token", lambda: alive.keys[f"swarm/{S}/r1/alive/agent"] >= 1)
-        listed = {str(r.ok.key_expr) for r in st.liveliness().get("swarm/*/*/alive/*", timeout=DEADLINE) if r.ok}
-        assert listed == {f"swarm/{S}/r1/alive/agent"} and alive.count(f"swarm/{S}/r0/alive/agent") == 0, (listed, alive.keys)
+        assert alive.count(agent0) == 0, alive.keys
+        assert control_round_trip(st, f"swarm/{S}/*/alive/*") == [f"swarm/{S}/r1/alive/agent"]  # the router's table has no r0
         forged_token.undeclare()  # from here on the chimera's session holds no token its own queries could answer locally
-        tokens.append(r0.liveliness().declare_token(f"swarm/{S}/r0/alive/agent"))
-        alive.wait("r0's own token", lambda: alive.keys[f"swarm/{S}/r0/alive/agent"] >= 1)  # the watcher would have seen it
+        tokens.append(r0.liveliness().declare_token(agent0))
+        alive.wait("r0's own token", lambda: alive.keys[agent0] >= 1)  # the watcher sees an r0 token when r0 declares it
 
-        # query liveliness: r0 asks for the simulator's token and gets it; the same queries from the chimera get no
-        # answer at all (the router drops them: each ends at its own timeout, empty); nor does it watch tokens
+        # query and watch liveliness: r0 asks for the simulator's token and gets it; the chimera's queries are
+        # refused (a final, no reply) though r0's, r1's and the simulator's tokens are there, and its watch hears nothing
         simulator = f"swarm/{S}/world/alive/simulator"
         tokens.append(sim.liveliness().declare_token(simulator))
-        alive_sim, spy_alive = Inbox(), Inbox()
-        watch.append(st.liveliness().declare_subscriber(simulator, alive_sim, history=True))
-        alive_sim.wait("the simulator's token", lambda: alive_sim.keys[simulator] >= 1)  # the router holds it now
+        assert set(control_round_trip(sim, simulator)) == {simulator}  # its own round trip: the router holds the token now
+        assert control_round_trip(r0, simulator) == [simulator]
+        spy_alive = Inbox()
         watch.append(chimera.liveliness().declare_subscriber(f"swarm/{S}/**", spy_alive, history=True))
-        assert {str(r.ok.key_expr) for r in r0.liveliness().get(simulator, timeout=DEADLINE) if r.ok} == {simulator}
-        assert [r for r in chimera.liveliness().get(simulator, timeout=2.0)] == []
-        assert [r for r in chimera.liveliness().get(f"swarm/{S}/**", timeout=2.0)] == []  # r0's, r1's and the simulator's are there
+        assert control_round_trip(chimera, simulator) == []
+        assert control_round_trip(chimera, f"swarm/{S}/**") == []  # and the watch's history would have come before this
         assert spy_alive.count() == 0 and spy.count() == 0, (spy_alive.keys, spy.keys)
         for x in (*tokens, *watch, *subs, forged, own, obs):
             x.undeclare()
