@@ -17,7 +17,7 @@ import zenoh
 
 from agents.core.world import pairwise_rmse
 from services.offline.experiment import run_single
-from services.sim.launcher import LaunchSettings, launch
+from services.launch.sim import LaunchSettings, launch
 from services.config.scenario import PROFILES, WorldSection
 from services.config.zenoh_config import ZenohOptions, make_config
 

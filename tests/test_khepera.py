@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.core.kinematics import KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED
-from services.real.khepera import (
+from services.real.protocols.khepera import (
     METRES_PER_TICK,
     UNITS_PER_MMS,
     Reply,

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.real.nmea import (
+from services.real.protocols.swistrack import (
     COUNTERS,
     LAYOUTS,
     MAX_LINE,

@@ -22,7 +22,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from services.offline.analysis import analyze_file, poses_from_recording
-from services.sim.launcher import LaunchSettings, launch
+from services.launch.sim import LaunchSettings, launch
 from services.record.mcap_io import MANIFEST, STATS, JsonDecoderFactory, read_metadata, read_records
 from services.record.recorder import Recorder, RecorderSettings
 from services.record.replay import replay
