@@ -19,6 +19,7 @@ from services.config.zenoh_config import ZenohOptions, make_config
 from services.real.fake_khepera import FakeKhepera, FakeKheperaSettings
 from services.real.gateway import Gateway, GatewaySettings
 from services.real.khepera import twist_to_wheels
+from waiting import wait_for
 
 
 @contextmanager
@@ -32,14 +33,6 @@ def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-unty
         stop.set()
         th.join(timeout=10)
         assert not th.is_alive()
-
-
-def wait_for(cond, timeout: float, what: str) -> float:  # type: ignore[no-untyped-def]
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, f"{what} not within {timeout:g} s"
-        time.sleep(0.005)
-    return time.monotonic() - t0
 
 
 @pytest.fixture

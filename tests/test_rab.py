@@ -28,6 +28,7 @@ from services.real.gateway import RAB_COUNTERS
 from services.real.gateway import Gateway, GatewaySettings
 from services.real.nmea import encode_line
 from services.real.rab import COUNTERS, MAX_LINE, BoardReading, RabParser
+from waiting import wait_for
 
 SWARM = [sys.executable, "-m", "services.cli"]
 DROPS = ("bad_checksum", "malformed", "overlong", "unknown")  # every line is a reading or exactly one of these
@@ -256,13 +257,6 @@ def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-unty
         stop.set()
         th.join(timeout=10)
         assert not th.is_alive()
-
-
-def wait_for(cond, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, f"{what} not within {timeout:g} s"
-        time.sleep(0.005)
 
 
 @pytest.fixture

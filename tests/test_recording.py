@@ -29,18 +29,9 @@ from services.record.replay import replay
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
-from waiting import wait_until_matched
+from waiting import wait_for, wait_until_matched
 
 TF_TOPIC = "/tf"
-
-
-def wait_for_count(what: str, count, target: int, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
-    """Poll ``count()`` until it reaches ``target``; fail naming ``what`` and the last count after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while (value := count()) < target:
-        if time.monotonic() > deadline:
-            pytest.fail(f"{what}: {value} of {target} after {timeout:g} s")
-        time.sleep(0.01)
 
 
 def recorded_bus_messages(rec: Recorder) -> int:
@@ -140,7 +131,7 @@ def test_replay_into_a_recorder_gives_the_same_messages(recorded, tmp_path: Path
             wait_until_matched(probe)
         n, bad = replay(pub_s, out / "run.mcap", threading.Event(), speed=None)
         assert bad == 0
-        wait_for_count("replayed messages in the recorder", lambda: recorded_bus_messages(rec), n, timeout=30)
+        wait_for(lambda: recorded_bus_messages(rec) >= n, 30.0, lambda: f"{n} replayed messages in the recorder (it has {recorded_bus_messages(rec)})")
         stop.set()
         th.join()
     original = Counter((r.topic, json.dumps(r.data, sort_keys=True)) for r in read_records(out / "run.mcap") if r.topic != "/tf")
@@ -273,7 +264,7 @@ def test_split_by_duration_gives_several_complete_files(tmp_path: Path) -> None:
             pub.put(encode(Pose(robot="r0", t=n * 0.01, seq=n, x=0.0, y=0.0, theta=0.0)))
             n += 1
             time.sleep(0.005)  # pacing: the messages span several split periods
-        wait_for_count("published messages in the recorder", lambda: recorded_bus_messages(rec), n)
+        wait_for(lambda: recorded_bus_messages(rec) >= n, 10.0, lambda: f"{n} published messages in the recorder (it has {recorded_bus_messages(rec)})")
         stop.set()
         th.join()
     files = box["sink"].files
