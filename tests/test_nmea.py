@@ -21,7 +21,7 @@ from services.real.nmea import (
     subscribe_command,
 )
 
-CAPTURE = Path(__file__).resolve().parents[2] / "shared" / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"  # ../shared beside the clone
+CAPTURE = Path(__file__).resolve().parent / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"  # provenance: its README.md
 STOP = b"$STEP_STOP*55\r\n"
 
 

@@ -20,7 +20,7 @@ from services.config.zenoh_config import ZenohOptions, make_config
 from services.real.nmea import Frame, NmeaParser, Particle
 from services.real.tracker import MapperSettings, PoseMapper
 
-CAPTURE = Path(__file__).resolve().parents[2] / "shared" / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"
+CAPTURE = Path(__file__).resolve().parent / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"
 SWARM = [sys.executable, "-m", "services.cli"]
 
 
