@@ -313,6 +313,31 @@ def _agent_tokens(ep: str) -> set[str]:
         return {str(r.ok.key_expr) for r in s.liveliness().get("swarm/demo/*/alive/agent", timeout=2.0) if r.ok is not None}
 
 
+def _wait_for_answered_ticks(ep: str, robots: tuple[str, ...], timeout: float = 30.0) -> None:
+    """Until each of ``robots`` has published a twist that answers a lockstep tick (seen through a client session of
+    the test): its host has had the simulator's ticks, which come after the simulator's token."""
+    import threading
+
+    import zenoh
+
+    from schemas.codec import CODECS, Rejections
+    from services.config.zenoh_config import ZenohOptions, make_config
+
+    answered: set[str] = set()
+    done = threading.Event()
+    rejections = Rejections()
+
+    def on_twist(sample: zenoh.Sample) -> None:
+        twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), rejections)
+        if twist is not None and twist.tick is not None:  # a zero twist on the way out has no tick
+            answered.add(twist.robot)
+            if answered >= set(robots):
+                done.set()
+
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(ep,)))) as s, s.declare_subscriber("swarm/demo/*/cmd_vel", on_twist):
+        assert done.wait(timeout), f"ticks answered by {sorted(answered)} only, not by each of {robots}, within {timeout:g} s"
+
+
 def test_a_host_refuses_when_any_of_its_robots_has_an_agent(procs) -> None:  # type: ignore[no-untyped-def]
     ep = _endpoint()
     router = procs.start([*SWARM, "router", "--listen", ep])
@@ -396,7 +421,7 @@ def test_a_lockstep_host_exits_1_once_its_simulator_is_gone(procs, tmp_path: Pat
     sim = procs.start([*SWARM, "simulator", "--scenario", str(scenario), "--connect", ep, "--mode", "client", "--duration", "600",
                        "--wait-agents", "2", "--log-level", "info"])  # fmt: skip
     sim.wait_for_line("starting without agents for r3", stream="stderr", timeout=30)
-    time.sleep(1.0)  # some ticks answered: the host has seen the simulator
+    _wait_for_answered_ticks(ep, ("r0", "r1", "r2"))  # ticks answered: the host has seen the simulator
     sim.send_signal(9)
     t0 = time.monotonic()
     rc = host.wait(timeout=30)
