@@ -3,8 +3,10 @@
 The browser test drives Debian's ``chromium`` with Playwright (``executable_path``: no browser download)
 against a live ``swarm sim --realtime --robots 4 --view``: four robots drawn where the bus says they are
 (within 2 cm), the RMSE curve growing, belief ellipses once the first readings are in, four agents alive,
-and one agent killed with SIGKILL shown dead within 1 s. It saves ``bench/results/view.png``. Without
-chromium or playwright it skips with the reason; under ``CI=true`` it fails instead.
+and one agent killed with SIGKILL shown dead within 1 s, and not one console error (no missing favicon).
+It saves a screenshot, ``view.png``, in its ``tmp_path`` (never into the tracked tree: the README's
+``bench/results/view.png`` is one such picture, copied by hand). Without chromium or playwright it skips
+with the reason; under ``CI=true`` it fails instead.
 """
 
 from __future__ import annotations
@@ -44,7 +46,6 @@ from services.view.server import (
 
 SWARM = [sys.executable, "-m", "services.cli"]
 ROOT = Path(__file__).resolve().parents[1]
-SCREENSHOT = ROOT / "bench" / "results" / "view.png"
 
 
 def _pose(robot: str, t: float, seq: int, x: float, y: float, theta: float = 0.0, source: str = "sim") -> bytes:
@@ -224,6 +225,10 @@ def test_swarm_view_serves_the_page_and_at_most_20_frames_a_second(procs) -> Non
             assert urllib.request.urlopen(url + "view.css", timeout=10).headers["Content-Type"].startswith("text/css")
             with pytest.raises(urllib.error.HTTPError, match="404"):
                 urllib.request.urlopen(url + "nothing", timeout=10)
+            # a browser that asks for the icon anyway gets no content, not a 404 (the page names its own, inline)
+            icon = urllib.request.urlopen(url + "favicon.ico", timeout=10)
+            assert icon.status == 204 and icon.read() == b"" and icon.headers["Content-Length"] is None
+            assert b'<link rel="icon" href="data:image/svg+xml,' in urllib.request.urlopen(url, timeout=10).read()
             ws_url = url.replace("http://", "ws://") + "ws"
             with pytest.raises(Exception, match="403"):  # another site's page may not read the swarm from loopback
                 connect(ws_url, origin="http://evil.example", open_timeout=10).close()
@@ -364,6 +369,10 @@ def test_the_page_in_chromium_against_a_live_realtime_sim(procs, tmp_path: Path)
         browser = pw.chromium.launch(executable_path=chromium, headless=True)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 760})
+            # every console error of the page, a failed load among them (before the inline icon: /favicon.ico's 404)
+            console_errors: list[str] = []
+            page.on("console", lambda msg: msg.type == "error" and console_errors.append(f"{msg.text} ({msg.location})"))
+            page.on("pageerror", lambda exc: console_errors.append(f"uncaught: {exc}"))
             page.goto(url)
             # four robots drawn, four agents alive (the health panel, from liveliness)
             page.wait_for_function("() => window.swarmView.robots.length === 4 && window.swarmView.alive.agent === 4", timeout=90_000)
@@ -416,9 +425,10 @@ def test_the_page_in_chromium_against_a_live_realtime_sim(procs, tmp_path: Path)
             view = page.evaluate("() => window.swarmView")
             assert view["alive"]["agent"] == 3 and next(r for r in view["robots"] if r["name"] == "r1")["agent"] == 0
             time.sleep(3.0)  # r1 standing still for a while in the picture
-            SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT))
-            print(f"screenshot: {SCREENSHOT}")
+            screenshot = tmp_path / "view.png"
+            page.screenshot(path=str(screenshot))
+            print(f"screenshot: {screenshot}")
+            assert console_errors == [], console_errors
         finally:
             browser.close()
     sim.send_signal(signal.SIGINT)

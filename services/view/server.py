@@ -631,6 +631,10 @@ class ViewServer:
         elif path in STATIC_FILES:
             name, ctype = STATIC_FILES[path]
             body = _static(name)
+        elif path == "/favicon.ico":
+            # the page carries its icon inline (index.html); a browser that asks anyway (state.json in a tab) gets
+            # "no content" rather than a 404 in its console; a 204 has neither body nor Content-Length
+            return Response(HTTPStatus.NO_CONTENT.value, HTTPStatus.NO_CONTENT.phrase, Headers([("Cache-Control", "max-age=86400")]), b"")
         else:
             return connection.respond(HTTPStatus.NOT_FOUND, "not found\n")
         headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))), ("Cache-Control", "no-store"),
