@@ -385,32 +385,75 @@ def test_peer_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenari
 
 # ---------------------------------------------------------------------------------- 6. one agent terminated mid-run
 
-DROP_ATTEMPTS = 3  # the agent's token may go just before or just after a tick is sent: a few runs see both orders
+DROP_AFTER_STEP = 100  # of 625 (40 s): r1's agent is terminated between this step and the next, mid-run
 
 
-def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Path, monkeypatch, caplog) -> None:  # type: ignore[no-untyped-def]
     """README ("Time"): an agent that disappears is dropped and its robot stops; `swarm sim` exits 0 only for a
-    complete run (no agent dropped). A run that lost r1's agent at step ~100 of 625 may not say "run complete"."""
+    complete run (no agent dropped). A run that lost r1's agent at step 100 of 625 may not say "run complete".
+
+    The agent's token may go just after a tick is sent (the simulator waits for r1's answer and drops it at
+    that step: "left at step") or just before, after r1 answered the last one: then r1 is not expected at the
+    next tick, and a run once ended "complete" with a dead agent. That second order is the finding, and one run
+    makes it happen every time: `swarm sim`'s launcher runs in this process (its agents are real processes on
+    real Zenoh), and after step 100, in the simulator's own per-step callback, so before the next tick is built,
+    r1's agent gets SIGTERM and the simulator goes on only once its own view of the tokens has lost r1."""
+    import logging
+    import threading
+
+    import msgspec
+    import numpy as np
+
+    from services.config.scenario import PROFILES
+    from services.sim import launcher
+    from services.sim.simulator import Simulator
+    from waiting import wait_for
+
+    box: dict[str, object] = {}
+
+    class WatchedSimulator(Simulator):
+        """The launcher's simulator, unchanged, kept where the test can ask which agents' tokens it sees."""
+
+        def __enter__(self) -> "WatchedSimulator":
+            box["sim"] = self
+            return super().__enter__()  # type: ignore[return-value]
+
+    monkeypatch.setattr(launcher, "Simulator", WatchedSimulator)
+    caplog.set_level(logging.INFO, logger="swarm")
     tree = ProcessTree()
-    bad: list[str] = []
-    for attempt in range(DROP_ATTEMPTS):
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        swarm = f"faults-drop-{os.getpid()}-{attempt}"
-        sim = procs.start([*SWARM, "sim", "--duration", "40", "--out", str(tmp_path / f"out{attempt}"), "--quiet", "--log-level", "info",
-                           "--listen", endpoint, "--swarm", swarm])  # fmt: skip
-        sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
-        tree.add_tree(sim.pid)
-        victim = next(pid for pid in agent_pids(sim) if " --robot r1 " in f" {cmdline(pid)} ")
-        step = wait_for_step(endpoint, swarm, 100, UP_WITHIN)
-        os.kill(victim, signal.SIGTERM)
-        rc, _ = exit_status(sim, 60.0, "swarm sim after SIGTERM to r1's agent")
-        sim.close_streams()
-        verdict = [ln.rstrip() for ln in sim.lines["stdout"] if ln.startswith(("run ", "twists "))]
-        notes = stderr_lines(sim, "left at step") + stderr_lines(sim, "exited with status")
-        print(f"\n[one agent terminated, run {attempt + 1}] r1's agent SIGTERMed at step >= {step} of 625; swarm sim exit status {rc}; "
-              f"{verdict}; {notes}")  # fmt: skip
-        if not (rc == 1 and verdict and verdict[-1].startswith("run INCOMPLETE") and "agents dropped: r1" in verdict[-1]):
-            bad.append(f"run {attempt + 1}: r1's agent exited at step ~{step} of 625, yet exit status {rc} and {verdict}\n{sim.output()}")
-            break  # one such run is the finding
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=40.0)
+    settings = launcher.LaunchSettings(scenario=scn, out=tmp_path / "out", swarm=f"faults-drop-{os.getpid()}", log_level="info")
+    waited: list[float] = []
+
+    def on_agents(agents) -> None:  # type: ignore[no-untyped-def]
+        box["agents"] = agents
+        for a in agents:
+            tree.add_tree(a.pid)
+
+    def progress(k: int, t: float, pose: np.ndarray) -> None:
+        if k != DROP_AFTER_STEP:
+            return
+        sim: Simulator = box["sim"]  # type: ignore[assignment]
+        assert sim.alive_agents() == {"r0", "r1", "r2", "r3"}, sim.alive_agents()
+        victim = next(a for a in box["agents"] if " --robot r1 " in f" {cmdline(a.pid)} ")  # type: ignore[attr-defined]
+        victim.send_signal(signal.SIGTERM)
+        waited.append(wait_for(lambda: "r1" not in sim.alive_agents(), UP_WITHIN, "r1's token gone from the simulator's view"))
+
+    res = launcher.launch(settings, threading.Event(), progress=progress, on_agents=on_agents, finish=lambda r: launcher.report(settings, r))
+    verdict = [ln for ln in res.report.splitlines() if ln.startswith(("run ", "twists "))]
+    notes = [r.getMessage() for r in caplog.records if "r1" in r.getMessage() and ("left" in r.getMessage() or "exited" in r.getMessage())]
+    print(f"\n[one agent terminated] r1's agent SIGTERMed after step {DROP_AFTER_STEP} of {scn.steps}, its token gone from the "
+          f"simulator's view {waited[0] if waited else float('nan'):.2f} s later; {verdict}; {notes}")  # fmt: skip
     nothing_left(procs, tree, "one agent terminated")
-    assert not bad, bad[0]
+    assert waited, f"the run ended before step {DROP_AFTER_STEP}\n{res.report}"
+    # what `swarm sim` prints and its exit status (1: services/cli/sim.py returns EXIT_OK only for res.complete)
+    assert not res.complete and verdict and verdict[-1].startswith("run INCOMPLETE") and "agents dropped: r1" in verdict[-1], res.report
+    assert res.dropped_agents == ["r1"], res.report
+    # the order made: the departure was noticed before the next step, not as a missing answer to a tick
+    assert f"agent r1 left before step {DROP_AFTER_STEP}: its robot stops" in notes, notes
+    # the run went on to its end with the others; r1's robot stood still from then on, after moving before
+    assert res.poses.shape[0] == scn.steps + 1, res.report
+    r1 = res.poses[:, 1]
+    np.testing.assert_array_equal(r1[DROP_AFTER_STEP:], np.broadcast_to(r1[DROP_AFTER_STEP], r1[DROP_AFTER_STEP:].shape))
+    assert not np.allclose(r1[:DROP_AFTER_STEP], r1[DROP_AFTER_STEP]), "r1's robot never moved before its agent left"
+    assert not np.allclose(res.poses[-1, [0, 2, 3]], res.poses[DROP_AFTER_STEP, [0, 2, 3]]), "the others stopped too"
