@@ -9,7 +9,7 @@ CARGO ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
 MCAP_CHECK_DIR := $(CACHE)/mcap-check
 MCAP_CHECK := $(MCAP_CHECK_DIR)/release/swarm-mcap-check
 
-.PHONY: sim test experiment bench clean mcap-check chromium
+.PHONY: sim test test-fast experiment bench clean mcap-check chromium
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,12 @@ chromium:
 # container images are built by the tests that use them (make image, make zenohd-image: cached layers)
 test: $(STAMP) mcap-check zenohd chromium
 	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q
+
+# the edit loop: every test but those marked slow, docker, browser or realtime (pyproject.toml says what each
+# means); `make test` above, what CI runs, still runs them all
+FAST := not slow and not docker and not browser and not realtime
+test-fast: $(STAMP) mcap-check zenohd
+	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q -m "$(FAST)"
 
 experiment: $(STAMP)
 	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories

@@ -12,6 +12,18 @@ import pytest
 TERM_GRACE = 5.0  # [s] teardown: how long the processes still running get after SIGTERM, before SIGKILL
 
 
+DOCKER_FIXTURES = {"image", "zenohd_image"}  # below: they build the images, so a test using one needs the engine
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test that uses the image fixtures is marked ``docker`` wherever it lives, so that `make test-fast`
+    (``-m "not docker ..."``) never starts a build of several minutes because a marker was forgotten."""
+    for item in items:
+        if DOCKER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.docker)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

@@ -407,6 +407,7 @@ def test_a_host_killed_mid_run_drops_its_robots_and_the_others_gather(tmp_path: 
     assert pairwise_rmse(res.poses[-1][[0, 1, 4, 5]][None])[0] < 0.4
 
 
+@pytest.mark.realtime
 def test_a_lockstep_host_exits_1_once_its_simulator_is_gone(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     from services.config.scenario import PROFILES, encode_scenario
 

@@ -34,7 +34,8 @@ def _final_status(log: Path) -> str:
     return lines[-1]
 
 
-@pytest.mark.parametrize(("robots", "per_process"), [(4, 1), (6, 1), (6, 3), (6, 6)], ids=["4x1", "6x1", "6-in-2x3", "6-in-1"])
+@pytest.mark.parametrize(("robots", "per_process"), [pytest.param(4, 1, id="4x1", marks=pytest.mark.slow), pytest.param(6, 1, id="6x1", marks=pytest.mark.slow),
+                                                     pytest.param(6, 3, id="6-in-2x3"), pytest.param(6, 6, id="6-in-1")])  # fmt: skip
 def test_lockstep_swarm_of_processes_converges_and_reproduces_the_in_process_run(tmp_path: Path, robots: int, per_process: int) -> None:
     """One agent process per robot, or agent hosts of 3 robots, or every robot in one host: the same run, exactly."""
     scn = _scn(60.0, world=msgspec.structs.replace(FIG6B.world, robots=robots))
@@ -51,7 +52,7 @@ def test_lockstep_swarm_of_processes_converges_and_reproduces_the_in_process_run
 RANGE_POSES = [(0.0, 0.0, 0.3), (1.0, 0.1, -2.0), (2.0, -0.1, 1.0), (0.9, 1.0, 2.5), (2.1, 1.1, -0.5), (0.1, 1.2, 0.0)]
 
 
-@pytest.mark.parametrize("per_process", [1, 3, 6])
+@pytest.mark.parametrize("per_process", [pytest.param(1, marks=pytest.mark.slow), 3, 6])
 def test_hosts_of_robots_with_different_neighbour_sets_reproduce_their_own_processes(tmp_path: Path, per_process: int) -> None:
     """A range-limited graph (2 or 3 neighbours each): in a host the rows are padded to the widest robot, and each
     robot still draws and sums exactly what its own process does, which ``run_single`` computes."""
@@ -66,6 +67,8 @@ def test_hosts_of_robots_with_different_neighbour_sets_reproduce_their_own_proce
     assert bad.size == 0, f"bus run ({per_process} per process) departs from its robots' own cores at step {bad[0]} by {diff[bad[0]]:.3e} m"
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_realtime_swarm_converges(tmp_path: Path) -> None:
     scn = _scn(15.0)
     res = launch(LaunchSettings(scenario=scn, controller="bayesian", clock="realtime", out=tmp_path), threading.Event())

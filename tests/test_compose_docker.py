@@ -24,6 +24,8 @@ import pytest
 from services.record.mcap_io import read_records
 from tests.docker_env import IMAGE, docker, in_ci
 
+pytestmark = pytest.mark.docker  # builds and runs the project's images: needs the Docker engine
+
 SWARM = [sys.executable, "-m", "services.cli"]
 
 

@@ -49,6 +49,7 @@ def test_fig4_stop_and_go() -> None:
     assert rb[-1] < 0.35 and rb[-1] < 0.5 * rb[k10], "with stop-and-go the swarm should gather"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("profile", ["fig6b", "fig6c"])
 def test_bayesian_beats_basic_in_the_paper_profiles(profile: str) -> None:
     res = run_experiment(_small(profile, runs=50), jobs=2)

@@ -246,6 +246,7 @@ def test_agents_of_a_killed_sim_exit_with_status_1(procs, tmp_path: Path) -> Non
 # ---------------------------------------------------------------------------------- 2. the simulator of a lockstep agent dies
 
 
+@pytest.mark.realtime
 def test_lockstep_agent_exits_1_once_its_simulator_is_gone(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
     scn = write_scenario(tmp_path, scenario_text, robots=2)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -374,11 +375,13 @@ def router_restart(procs, tmp_path: Path, scenario_text: str, mode: str, down: f
     nothing_left(procs, tree, f"router {tag}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("down", [1.0, 3.0], ids=["down-1s", "down-3s"])
 def test_client_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str, down: float) -> None:  # type: ignore[no-untyped-def]
     router_restart(procs, tmp_path, scenario_text, "client", down, f"client, down {down:g} s")
 
 
+@pytest.mark.slow
 def test_peer_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
     router_restart(procs, tmp_path, scenario_text, "peer", 1.0, "peer, down 1 s")
 

@@ -21,6 +21,8 @@ import pytest
 
 from tests.docker_env import IMAGE, docker
 
+pytestmark = pytest.mark.docker  # builds and runs the project's image: needs the Docker engine
+
 ROOT = Path(__file__).resolve().parents[1]
 BUILD_TIMEOUT = 2400.0  # [s] a cold build here took 2.5 min (base image ~1-2 min, wheels seconds, image ~1.5 min)
 RUN_TIMEOUT = 120.0  # [s] one `docker run`

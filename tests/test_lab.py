@@ -203,6 +203,8 @@ def run_lab(procs, tmp_path: Path, lab: Lab, *extra: str, timeout: float = 240.0
     return rc, p, out
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_a_mixed_swarm_of_fake_real_and_simulated_robots_converges(procs, tmp_path: Path) -> None:
     lab = example_on_free_ports(duration=45.0)
     rc, p, out = run_lab(procs, tmp_path, lab, "--record", str(tmp_path / "lab.mcap"))
@@ -241,6 +243,8 @@ def test_a_mixed_swarm_of_fake_real_and_simulated_robots_converges(procs, tmp_pa
     assert sources == {"r0": "tracker", "r1": "tracker", "r2": "sim", "r3": "sim"}
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_basic_robots_stop_on_readings_lost_with_probability_0_7_and_start_again(procs, tmp_path: Path) -> None:
     """A board that misses readings: Basic robots stop once every estimate is older than 2 s, and go on at the next reading."""
     lab = example_on_free_ports(duration=25.0, controller="basic")
@@ -256,6 +260,8 @@ def test_basic_robots_stop_on_readings_lost_with_probability_0_7_and_start_again
     assert last_counters(out / "logs" / "tracker.log", "tracker counters:")["lost_robots"] == 0
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_a_tracked_robot_hidden_for_3_s_stops_and_starts_again(procs, tmp_path: Path) -> None:
     """The camera loses r0 for 3 s: no pose, so no reading by or of it (stale poses); its Basic agent's every
     estimate is older than 2 s before the 3 s are over, so it stops, and a reading after the robot is seen again

@@ -13,12 +13,15 @@ import csv
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from agents.core.range_bearing import relative_position
 from services.offline.analysis import poses_at
 from services.offline.refilter import RECEIVE, SHARED, Recording, load_recording, refilter, run_variant
 from services.record.mcap_io import read_records
 from test_lab import example_on_free_ports, run_lab
+
+pytestmark = [pytest.mark.realtime, pytest.mark.slow]  # a real-time `swarm lab --fake` run recorded: ~30 s
 
 BOUND = 0.6  # [m] the Bayesian re-run's mean estimate error; seen 0.21 (a 25 s run) and 0.25 (20 s), the live beliefs' 0.21 and 0.25
 

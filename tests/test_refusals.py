@@ -168,6 +168,7 @@ def test_a_second_run_on_the_same_folder_is_refused_unless_forced(tmp_path: Path
     assert_refused(refused, "sim", str(same), "in use by another run", f"pid {first.pid}")
 
 
+@pytest.mark.slow
 def test_two_runs_side_by_side_each_give_their_solo_numbers(tmp_path: Path, procs) -> None:
     seeds = (11, 12)
 
@@ -207,6 +208,7 @@ def test_two_runs_side_by_side_each_give_their_solo_numbers(tmp_path: Path, proc
 # ------------------------------------------------------------------ 2. two swarms on one router
 
 
+@pytest.mark.slow
 def test_two_swarms_share_one_router_and_a_swarm_has_one_simulator(tmp_path: Path, procs) -> None:
     ep = endpoint()
     router = procs.start([*SWARM, "router", "--listen", ep])

@@ -21,6 +21,8 @@ from mcap.reader import make_reader
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
 
+pytestmark = pytest.mark.slow  # REPEATS fresh interpreters per test: 15-22 s each on 2 cores
+
 SWARM = [sys.executable, "-m", "services.cli"]
 REPEATS = 20
 EXIT_WITHIN = 2.0  # [s]

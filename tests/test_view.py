@@ -198,6 +198,7 @@ def _url(proc) -> str:  # type: ignore[no-untyped-def]
     return line.split()[2]
 
 
+@pytest.mark.realtime
 def test_swarm_view_serves_the_page_and_at_most_20_frames_a_second(procs) -> None:  # type: ignore[no-untyped-def]
     from websockets.sync.client import connect
 
@@ -269,6 +270,7 @@ def test_swarm_view_off_loopback_warns_and_a_busy_port_is_refused(procs) -> None
         assert view.wait(30) == 0, view.output()
 
 
+@pytest.mark.slow
 def test_swarm_view_on_a_replay(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """Unchanged on `swarm replay` output: the recording's poses, beliefs and RMSE; no process is alive (a replay has no tokens)."""
     from websockets.sync.client import connect
@@ -345,6 +347,9 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+@pytest.mark.browser
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_the_page_in_chromium_against_a_live_realtime_sim(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     chromium = _browser_or_skip()
     from playwright.sync_api import sync_playwright
