@@ -31,6 +31,8 @@ import pytest
 from services.record.mcap_io import read_records
 from tests.docker_env import IMAGE, ROOT, docker, in_ci
 
+pytestmark = pytest.mark.docker  # builds and runs the project's images: needs the Docker engine
+
 SWARM = [sys.executable, "-m", "services.cli"]
 USER_UID = 1000  # the unprivileged author of a compose file when the suite runs as root (setpriv: no account needed)
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from processes import PR_SET_CHILD_SUBREAPER, ProcessTree, children_of, cmdline
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from services.config.runtime import free_tcp_port
@@ -36,68 +37,9 @@ SIM_ENDS_WITHIN = 12.0  # [s] a `swarm sim` whose agents all exited ("well befor
 RESTART_RUN = 150.0  # [s] simulated: about 2300 lockstep steps, ~5 s of wall time with 4 agents in client mode
 KILL_AT_STEP = 400  # the router is killed once the clock has passed this step: mid-run
 RUN_ENDS_WITHIN = 60.0  # [s] after the router is back
-PR_SET_CHILD_SUBREAPER = 36
 
 
 # ---------------------------------------------------------------------------------- processes
-
-
-def _stat(pid: int) -> tuple[str, int, int] | None:
-    """(state, ppid, start time) of a process from /proc/<pid>/stat; None when there is no such process."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    rest = text.rsplit(")", 1)[1].split()  # after the command name, which may hold spaces and parentheses
-    return rest[0], int(rest[1]), int(rest[19])  # fields 3, 4 and 22
-
-
-def children_of(pid: int) -> list[int]:
-    out = []
-    for name in os.listdir("/proc"):
-        if name.isdigit() and (st := _stat(int(name))) is not None and st[1] == pid:
-            out.append(int(name))
-    return sorted(out)
-
-
-def cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
-    except OSError:
-        return ""
-
-
-class ProcessTree:
-    """Every process a test started and every child of those seen so far, by (pid, start time)."""
-
-    def __init__(self) -> None:
-        self.known: dict[int, int] = {}
-
-    def add_tree(self, pid: int) -> None:
-        st = _stat(pid)
-        if st is None or st[0] in "ZX":
-            return
-        self.known[pid] = st[2]
-        for c in children_of(pid):
-            self.add_tree(c)
-
-    def is_running(self, pid: int) -> bool:
-        st = _stat(pid)
-        return st is not None and st[0] not in "ZX" and st[2] == self.known.get(pid, st[2])
-
-    def running(self) -> list[int]:
-        return [pid for pid in self.known if self.is_running(pid)]
-
-    def wait_gone(self, pids: list[int], timeout: float) -> dict[int, float]:
-        """Seconds until each of ``pids`` was gone (polled every 5 ms); the ones still running are left out."""
-        t0 = time.monotonic()
-        gone: dict[int, float] = {}
-        while len(gone) < len(pids) and time.monotonic() - t0 < timeout:
-            for pid in pids:
-                if pid not in gone and not self.is_running(pid):
-                    gone[pid] = time.monotonic() - t0
-            time.sleep(0.005)  # polling for the deadline, not a synchronisation
-        return gone
 
 
 def nothing_left(procs, tree: ProcessTree, what: str) -> None:  # type: ignore[no-untyped-def]
@@ -246,6 +188,7 @@ def test_agents_of_a_killed_sim_exit_with_status_1(procs, tmp_path: Path) -> Non
 # ---------------------------------------------------------------------------------- 2. the simulator of a lockstep agent dies
 
 
+@pytest.mark.realtime
 def test_lockstep_agent_exits_1_once_its_simulator_is_gone(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
     scn = write_scenario(tmp_path, scenario_text, robots=2)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -374,43 +317,88 @@ def router_restart(procs, tmp_path: Path, scenario_text: str, mode: str, down: f
     nothing_left(procs, tree, f"router {tag}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("down", [1.0, 3.0], ids=["down-1s", "down-3s"])
 def test_client_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str, down: float) -> None:  # type: ignore[no-untyped-def]
     router_restart(procs, tmp_path, scenario_text, "client", down, f"client, down {down:g} s")
 
 
+@pytest.mark.slow
 def test_peer_mode_run_rides_out_a_router_restart(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
     router_restart(procs, tmp_path, scenario_text, "peer", 1.0, "peer, down 1 s")
 
 
 # ---------------------------------------------------------------------------------- 6. one agent terminated mid-run
 
-DROP_ATTEMPTS = 3  # the agent's token may go just before or just after a tick is sent: a few runs see both orders
+DROP_AFTER_STEP = 100  # of 625 (40 s): r1's agent is terminated between this step and the next, mid-run
 
 
-def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Path, monkeypatch, caplog) -> None:  # type: ignore[no-untyped-def]
     """README ("Time"): an agent that disappears is dropped and its robot stops; `swarm sim` exits 0 only for a
-    complete run (no agent dropped). A run that lost r1's agent at step ~100 of 625 may not say "run complete"."""
+    complete run (no agent dropped). A run that lost r1's agent at step 100 of 625 may not say "run complete".
+
+    The agent's token may go just after a tick is sent (the simulator waits for r1's answer and drops it at
+    that step: "left at step") or just before, after r1 answered the last one: then r1 is not expected at the
+    next tick, and a run once ended "complete" with a dead agent. That second order is the finding, and one run
+    makes it happen every time: `swarm sim`'s launcher runs in this process (its agents are real processes on
+    real Zenoh), and after step 100, in the simulator's own per-step callback, so before the next tick is built,
+    r1's agent gets SIGTERM and the simulator goes on only once its own view of the tokens has lost r1."""
+    import logging
+    import threading
+
+    import msgspec
+    import numpy as np
+
+    from services.config.scenario import PROFILES
+    from services.launch import sim as launcher
+    from services.sim.simulator import Simulator
+    from waiting import wait_for
+
+    box: dict[str, object] = {}
+
+    class WatchedSimulator(Simulator):
+        """The launcher's simulator, unchanged, kept where the test can ask which agents' tokens it sees."""
+
+        def __enter__(self) -> "WatchedSimulator":
+            box["sim"] = self
+            return super().__enter__()  # type: ignore[return-value]
+
+    monkeypatch.setattr(launcher, "Simulator", WatchedSimulator)
+    caplog.set_level(logging.INFO, logger="swarm")
     tree = ProcessTree()
-    bad: list[str] = []
-    for attempt in range(DROP_ATTEMPTS):
-        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-        swarm = f"faults-drop-{os.getpid()}-{attempt}"
-        sim = procs.start([*SWARM, "sim", "--duration", "40", "--out", str(tmp_path / f"out{attempt}"), "--quiet", "--log-level", "info",
-                           "--listen", endpoint, "--swarm", swarm])  # fmt: skip
-        sim.wait_for_line("all 4 agents are up", stream="stderr", timeout=UP_WITHIN)
-        tree.add_tree(sim.pid)
-        victim = next(pid for pid in agent_pids(sim) if " --robot r1 " in f" {cmdline(pid)} ")
-        step = wait_for_step(endpoint, swarm, 100, UP_WITHIN)
-        os.kill(victim, signal.SIGTERM)
-        rc, _ = exit_status(sim, 60.0, "swarm sim after SIGTERM to r1's agent")
-        sim.close_streams()
-        verdict = [ln.rstrip() for ln in sim.lines["stdout"] if ln.startswith(("run ", "twists "))]
-        notes = stderr_lines(sim, "left at step") + stderr_lines(sim, "exited with status")
-        print(f"\n[one agent terminated, run {attempt + 1}] r1's agent SIGTERMed at step >= {step} of 625; swarm sim exit status {rc}; "
-              f"{verdict}; {notes}")  # fmt: skip
-        if not (rc == 1 and verdict and verdict[-1].startswith("run INCOMPLETE") and "agents dropped: r1" in verdict[-1]):
-            bad.append(f"run {attempt + 1}: r1's agent exited at step ~{step} of 625, yet exit status {rc} and {verdict}\n{sim.output()}")
-            break  # one such run is the finding
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=40.0)
+    settings = launcher.LaunchSettings(scenario=scn, out=tmp_path / "out", swarm=f"faults-drop-{os.getpid()}", log_level="info")
+    waited: list[float] = []
+
+    def on_agents(agents) -> None:  # type: ignore[no-untyped-def]
+        box["agents"] = agents
+        for a in agents:
+            tree.add_tree(a.pid)
+
+    def progress(k: int, t: float, pose: np.ndarray) -> None:
+        if k != DROP_AFTER_STEP:
+            return
+        sim: Simulator = box["sim"]  # type: ignore[assignment]
+        assert sim.alive_agents() == {"r0", "r1", "r2", "r3"}, sim.alive_agents()
+        victim = next(a for a in box["agents"] if " --robot r1 " in f" {cmdline(a.pid)} ")  # type: ignore[attr-defined]
+        victim.send_signal(signal.SIGTERM)
+        waited.append(wait_for(lambda: "r1" not in sim.alive_agents(), UP_WITHIN, "r1's token gone from the simulator's view"))
+
+    res = launcher.launch(settings, threading.Event(), progress=progress, on_agents=on_agents, finish=lambda r: launcher.report(settings, r))
+    verdict = [ln for ln in res.report.splitlines() if ln.startswith(("run ", "twists "))]
+    notes = [r.getMessage() for r in caplog.records if "r1" in r.getMessage() and ("left" in r.getMessage() or "exited" in r.getMessage())]
+    print(f"\n[one agent terminated] r1's agent SIGTERMed after step {DROP_AFTER_STEP} of {scn.steps}, its token gone from the "
+          f"simulator's view {waited[0] if waited else float('nan'):.2f} s later; {verdict}; {notes}")  # fmt: skip
     nothing_left(procs, tree, "one agent terminated")
-    assert not bad, bad[0]
+    assert waited, f"the run ended before step {DROP_AFTER_STEP}\n{res.report}"
+    # what `swarm sim` prints and its exit status (1: services/cli/sim.py returns EXIT_OK only for res.complete)
+    assert not res.complete and verdict and verdict[-1].startswith("run INCOMPLETE") and "agents dropped: r1" in verdict[-1], res.report
+    assert res.dropped_agents == ["r1"], res.report
+    # the order made: the departure was noticed before the next step, not as a missing answer to a tick
+    assert f"agent r1 left before step {DROP_AFTER_STEP}: its robot stops" in notes, notes
+    # the run went on to its end with the others; r1's robot stood still from then on, after moving before
+    assert res.poses.shape[0] == scn.steps + 1, res.report
+    r1 = res.poses[:, 1]
+    np.testing.assert_array_equal(r1[DROP_AFTER_STEP:], np.broadcast_to(r1[DROP_AFTER_STEP], r1[DROP_AFTER_STEP:].shape))
+    assert not np.allclose(r1[:DROP_AFTER_STEP], r1[DROP_AFTER_STEP]), "r1's robot never moved before its agent left"
+    assert not np.allclose(res.poses[-1, [0, 2, 3]], res.poses[DROP_AFTER_STEP, [0, 2, 3]]), "the others stopped too"

@@ -112,6 +112,7 @@ def bus() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
             yield a, b, endpoint
 
 
+@pytest.mark.realtime
 def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # type: ignore[no-untyped-def]
     gw_session, test_session, _ = bus
     port = free_tcp_port()
@@ -234,6 +235,7 @@ def steps(log: list[tuple[float, int, int]]) -> list[int]:
     return [max(abs(b[1] - a[1]), abs(b[2] - a[2])) for a, b in zip(log, log[1:])]
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("fault", ["silent", "garbage"])
 def test_encoder_failures_never_widen_an_acceleration_step(rig: Rig, fault: str) -> None:
     """Encoder reads that fail (no `R` reply, or garbage) once let the next command through whole: the first
@@ -256,6 +258,7 @@ def test_encoder_failures_never_widen_an_acceleration_step(rig: Rig, fault: str)
     wait_for(lambda: rig.fake.speeds == (0, 0), 2.0, "zero speeds at exit")
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT, signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
 def test_every_stop_signal_leaves_the_wheels_at_zero(rig: Rig, sig: signal.Signals) -> None:
     """SIGHUP (what a dropped SSH session sends) once ended a driving gateway with status -1 and the robot's last
@@ -276,6 +279,7 @@ def test_every_stop_signal_leaves_the_wheels_at_zero(rig: Rig, sig: signal.Signa
     assert rig.fake.speed_log[-1][1:] == (0, 0)
 
 
+@pytest.mark.realtime
 def test_a_reconnected_robot_is_stopped_before_anything_else(rig: Rig) -> None:
     """A robot keeps its last speeds while its serial line is down; the first command of the new connection is zero
     speeds, before any encoder read or speed from the old ramp."""
@@ -295,6 +299,8 @@ def test_a_reconnected_robot_is_stopped_before_anything_else(rig: Rig) -> None:
     assert gw.wait(timeout=10) == 0
 
 
+@pytest.mark.realtime
+@pytest.mark.slow
 def test_a_slow_robot_is_named_in_one_warning_line(rig: Rig) -> None:
     """A robot answering in 0.35 s (the reply timeout is 0.2 s) was never driven: reconnects every second and only
     the counters said why. Now one warning line names it and the delay measured; with --reply-timeout above the
@@ -320,6 +326,7 @@ def test_a_slow_robot_is_named_in_one_warning_line(rig: Rig) -> None:
     assert "late_replies 0" in slow.output(), slow.output()
 
 
+@pytest.mark.realtime
 def test_a_non_finite_twist_is_counted_and_the_gateway_drives_on(rig: Rig) -> None:
     """A payload with u = NaN is refused (counted in rejected_twists); the next good twist drives the robot."""
     gw = rig.start("--max-accel", "20")

@@ -30,6 +30,7 @@ from services.config.settings import convert
 from services.real.fakes.lab import FakeLab, FakeLabSettings
 from waiting import wait_for
 
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]  # real-time labs and runs of many processes, each launcher killed
 SWARM = [sys.executable, "-m", "services.cli"]
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "labs" / "mixed-2real-2sim.toml"
 UP_WITHIN = 90.0  # [s] eleven fresh interpreters on a loaded 2-core machine

@@ -22,11 +22,12 @@ from schemas.messages import RangeBearing
 from services.cli import main
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 from services.config.settings import convert
+from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 from services.real.gateways.khepera import Gateway, GatewaySettings
 from services.real.protocols.swistrack import encode_line
 from services.real.protocols.rab import COUNTERS, MAX_LINE, BoardReading, RabParser
+from waiting import wait_for
 
 SWARM = [sys.executable, "-m", "services.cli"]
 DROPS = ("bad_checksum", "malformed", "overlong", "unknown")  # every line is a reading or exactly one of these
@@ -255,13 +256,6 @@ def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-unty
         stop.set()
         th.join(timeout=10)
         assert not th.is_alive()
-
-
-def wait_for(cond, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
-    t0 = time.monotonic()
-    while not cond():
-        assert time.monotonic() - t0 < timeout, f"{what} not within {timeout:g} s"
-        time.sleep(0.005)
 
 
 @pytest.fixture

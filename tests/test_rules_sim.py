@@ -158,6 +158,7 @@ def moved_steps(poses: np.ndarray, robot: int) -> np.ndarray:
     return np.flatnonzero(np.any(poses[1:, robot] != poses[:-1, robot], axis=-1))
 
 
+@pytest.mark.realtime
 def test_a_robot_whose_only_twist_has_gone_stale_stops_and_the_deadman_is_counted() -> None:
     duration = 6.0
     with realtime_run(duration) as run:
@@ -203,6 +204,7 @@ def test_a_robot_whose_only_twist_has_gone_stale_stops_and_the_deadman_is_counte
     assert moved_steps(res.poses, 1).size == 0, "r1 has no command: it never moves"
 
 
+@pytest.mark.realtime
 def test_non_finite_twists_are_refused_and_never_reach_the_world() -> None:
     duration = 30.0  # ended by the test once the good twist has been applied
     bad = [

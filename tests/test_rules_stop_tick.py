@@ -89,6 +89,7 @@ def exit_status(p, timeout: float, what: str) -> int:  # type: ignore[no-untyped
         pytest.fail(f"{what}: still running {timeout:g} s later\n{p.output()}")
 
 
+@pytest.mark.slow
 def test_agents_leave_on_the_stop_tick_with_status_0(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     _, _, sim, agents = start_swarm(procs, tmp_path, NEVER_ORPHANED, DURATION)
     steps = msgspec.structs.replace(scenario(), duration=DURATION).steps  # the stop tick is numbered after the last step
@@ -126,6 +127,7 @@ def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
                 return tick.step
 
 
+@pytest.mark.slow
 def test_without_a_stop_tick_agents_stay_until_their_orphan_timeout_and_exit_1(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     endpoint, swarm, sim, agents = start_swarm(procs, tmp_path, ORPHAN_TIMEOUT, 600.0)
     # 20 ticks answered by all three robots: the agents have seen the simulator and are in the run

@@ -17,7 +17,7 @@ from schemas.codec import CODECS
 from schemas.messages import Pose, RangeBearing
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.sim.sensing import SensingSettings, VirtualSensing
+from services.sim.sensing import SenseOptions, SensingSettings, VirtualSensing
 
 POSES = {"a": (0.0, 0.0, 0.0), "b": (1.0, 0.0, math.pi / 2), "c": (0.0, 2.0, -math.pi)}
 
@@ -53,7 +53,7 @@ def test_readings_are_the_core_range_and_bearing_at_the_rate() -> None:
 
 
 def test_a_robot_whose_pose_is_stale_is_neither_seen_nor_sees() -> None:
-    core = VirtualSensing(settings(max_pose_age=0.3), np.random.default_rng(2), now=0.0)
+    core = VirtualSensing(settings(options=SenseOptions(max_pose_age=0.3)), np.random.default_rng(2), now=0.0)
     run_for(core, 1.0)
     got = run_for(core, 2.0, hide="c", t0=1.0)
     late = [(o, rd) for o, rd in got if rd.t > 1.0 + 0.3 + 0.01]

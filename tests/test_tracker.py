@@ -22,7 +22,7 @@ from services.config.settings import SettingsError, convert
 from services.real.protocols.swistrack import Frame, NmeaParser, Particle, encode_line
 from services.real.trackers.swistrack import SwisTrackMapper, TrackerSettings
 
-CAPTURE = Path(__file__).resolve().parents[2] / "shared" / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"
+CAPTURE = Path(__file__).resolve().parent / "data" / "swistrack" / "swistrackplus-2009-04-16.nmea"
 SWARM = [sys.executable, "-m", "services.cli"]
 
 

@@ -151,7 +151,7 @@ class Recorder:
         then on is recorded). Returns the sink, closed."""
         exprs = self.s.keys or [self.keys.all()]
         subs = [self.session.declare_subscriber(e, self._on_sample) for e in exprs]
-        token = self.session.liveliness().declare_token(self.keys.alive("world", "recorder"))  # for swarm status
+        token = self.session.liveliness().declare_token(self.keys.world("recorder"))  # for swarm status
         self.sink = sink = McapSink(self.s)
         self.ready.set()
         if on_ready is not None:

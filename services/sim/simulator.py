@@ -226,7 +226,7 @@ class Simulator:
 
     def __enter__(self) -> "Simulator":
         k = self.keys
-        claim(self.session, k.alive("world", "simulator"), f"a simulator for swarm {self.s.swarm}")
+        claim(self.session, k.world("simulator"), f"a simulator for swarm {self.s.swarm}")
         with ExitStack() as stack:
 
             def publisher(key: str) -> zenoh.Publisher:
@@ -238,7 +238,7 @@ class Simulator:
             for n in self.names:
                 stack.enter_context(self.session.declare_subscriber(k.cmd_vel(n), self._on_cmd))
             stack.enter_context(self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True))
-            stack.enter_context(self.session.liveliness().declare_token(k.alive("world", "simulator")))
+            stack.enter_context(self.session.liveliness().declare_token(k.world("simulator")))
             self._stack = stack.pop_all()
         return self
 
