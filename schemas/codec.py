@@ -105,11 +105,20 @@ class Publication:
         self.put = put
         self.seq = 0
 
-    def send(self, **fields: object) -> msgspec.Struct:
-        """Build the message with the next ``seq`` (validated as a decoder would: ValueError for a bad field), send it, return it."""
+    def next(self, **fields: object) -> msgspec.Struct:
+        """The next message: ``fields`` and the next ``seq`` (checked as a decoder would: ValueError for a bad field),
+        numbered now, to be sent by :meth:`publish` (a publisher that builds a batch first, then sends it)."""
         msg = self.type(seq=self.seq, **fields)
-        self.put(self.codec.encode(msg))
         self.seq += 1
+        return msg
+
+    def publish(self, msg: msgspec.Struct) -> None:
+        self.put(self.codec.encode(msg))
+
+    def send(self, **fields: object) -> msgspec.Struct:
+        """Build the next message (see :meth:`next`), send it, return it."""
+        msg = self.next(**fields)
+        self.publish(msg)
         return msg
 
 

@@ -30,7 +30,7 @@ from .belief import BeliefSummary, Moments, Observations
 from .control_laws import LAWS, Gains, cyclic_pursuit, formation, rendezvous
 from .estimator import Estimator
 from .latest_observation import BasicEstimator, MotionEstimator
-from .particle_belief import DEFAULT_PARTICLES, DEFAULT_WALK_SIGMA, ParticleBelief
+from .particle_belief import DEFAULT_PARTICLES, DEFAULT_RESAMPLE_THRESHOLD, DEFAULT_WALK_SIGMA, ParticleBelief
 from .range_bearing import RangeBearingNoise, check_finite_observation
 from .ukf_belief import UnscentedBelief
 
@@ -55,7 +55,7 @@ class AgentConfig:
     gains: Gains = field(default_factory=Gains)
     particles: int = DEFAULT_PARTICLES
     walk_sigma: float = DEFAULT_WALK_SIGMA
-    resample_threshold: float = 0.5
+    resample_threshold: float = DEFAULT_RESAMPLE_THRESHOLD
     resampling: str = "systematic"
     max_obs_age: float | None | str = "default"
     pursuit_beta: float = 0.5

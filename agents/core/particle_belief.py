@@ -39,6 +39,7 @@ from .resampling import SCHEMES, effective_sample_size
 
 DEFAULT_PARTICLES = 512
 DEFAULT_WALK_SIGMA = 0.1  # [m / sqrt(s)]: ~0.14 m of unexplained neighbour motion per 2 s observation period
+DEFAULT_RESAMPLE_THRESHOLD = 0.5  # resample when the effective sample size falls below this fraction of the particles
 
 
 @dataclass
@@ -259,7 +260,7 @@ class ParticleBelief(Estimator):
         noise: RangeBearingNoise,
         n_particles: int = DEFAULT_PARTICLES,
         walk_sigma: float = DEFAULT_WALK_SIGMA,
-        resample_threshold: float = 0.5,
+        resample_threshold: float = DEFAULT_RESAMPLE_THRESHOLD,
         resampling: str = "systematic",
         max_obs_age: float | None = None,
     ) -> None:

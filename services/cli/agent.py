@@ -6,9 +6,8 @@ from __future__ import annotations
 import argparse
 
 from agents.core.agent_step import CONTROLLERS
-from agents.core.kinematics import DEFAULT_DT
 
-from .common import CLIError, add_log_level, add_swarm_argument, nonneg_int, one_controller, positive_float, robot_name
+from .common import CLIError, add_log_level, add_swarm_argument, help_default, nonneg_int, one_controller, positive_float, robot_name
 
 NAME = "agent"
 HELP = "run one robot's agent (or several robots' agents in one process): Bayes filter + control law on each robot's own Zenoh keys"
@@ -18,7 +17,7 @@ DESCRIPTION = (
     "With several robots (--robot repeated, or --robots R0,R1,...) one process hosts their agents: each robot keeps "
     "its keys, token, random stream and counters, and their filter steps run as one batched call; it refuses to start "
     "while any of them has an agent. "
-    "SIGINT/SIGTERM publish a zero twist and exit 0; a lockstep agent whose simulator is gone for --orphan-timeout "
+    "SIGINT, SIGTERM, SIGHUP and SIGQUIT publish a zero twist and exit 0; a lockstep agent whose simulator is gone for --orphan-timeout "
     "exits 1, and so does an agent whose launcher died."
 )
 
@@ -32,6 +31,8 @@ def robot_names(text: str) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from agents.settings import AgentSettings as A
+    from services.config.settings import default
     from services.config.zenoh_config import add_zenoh_arguments
 
     who = p.add_mutually_exclusive_group(required=True)
@@ -42,14 +43,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
     p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime", help="react in real time or answer the simulator's ticks")
-    p.add_argument("--period", type=positive_float, default=DEFAULT_DT, help=f"real-time control period [s] (default {DEFAULT_DT})")
-    p.add_argument("--belief-every", type=nonneg_int, default=4, help="publish the belief every N steps, 0 = never (default 4)")
+    p.add_argument("--period", type=positive_float, default=default(A, "period"), help=f"real-time control period [s] {help_default(A, 'period')}")
+    p.add_argument("--belief-every", type=nonneg_int, default=default(A, "belief_every"),
+                   help=f"publish the belief every N steps, 0 = never {help_default(A, 'belief_every')}")  # fmt: skip
     p.add_argument("--sigma-range", type=positive_float, help="range noise of the board [m] (overrides the scenario)")
     p.add_argument("--sigma-bearing", type=positive_float, help="bearing noise of the board [rad] (overrides the scenario)")
     p.add_argument("--seed", type=int, help="seed of the agent's random stream (default: the scenario's)")
-    p.add_argument("--status-every", type=positive_float, default=10.0, help="log a status line with counters every S seconds (default 10)")
-    p.add_argument("--orphan-timeout", type=positive_float, default=30.0,
-                   help="lockstep: exit (status 1) once the simulator's liveliness token has been gone this long [s] (default 30)")  # fmt: skip
+    p.add_argument("--status-every", type=positive_float, default=default(A, "status_every"),
+                   help=f"log a status line with counters every S seconds {help_default(A, 'status_every')}")  # fmt: skip
+    p.add_argument("--orphan-timeout", type=positive_float, default=default(A, "orphan_timeout"),
+                   help=f"lockstep: exit (status 1) once the simulator's liveliness token has been gone this long [s] {help_default(A, 'orphan_timeout')}")  # fmt: skip
     add_log_level(p, "info")
     add_zenoh_arguments(p)
 

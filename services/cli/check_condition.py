@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from agents.core.particle_belief import DEFAULT_PARTICLES
+
 from .common import CLIError, controllers, positive_float, positive_int
 
 NAME = "check-condition"
@@ -23,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometries", type=positive_int, help="random geometries (default 2000; 200 for bayesian)")
     p.add_argument("--draws", type=positive_int, help="noise draws per geometry (default 500; 32 for bayesian)")
     p.add_argument("--observations", type=positive_int, default=1, help="readings per neighbour folded in first (default 1)")
-    p.add_argument("--particles", type=positive_int, default=512, help="particles per neighbour (default 512)")
+    p.add_argument("--particles", type=positive_int, default=DEFAULT_PARTICLES, help=f"particles per neighbour (default {DEFAULT_PARTICLES})")
     p.add_argument("--arena", type=positive_float, default=3.0, help="side of the square the neighbours are drawn in [m]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--strict", action="store_true", help="exit 1 if any geometry violates the condition")

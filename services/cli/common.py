@@ -13,7 +13,8 @@ import msgspec
 import numpy as np
 
 from agents.core.agent_step import CONTROLLERS
-from services.config.scenario import PROFILES, Scenario, decode_scenario, encode_scenario, load_scenario
+from agents.core.particle_belief import DEFAULT_PARTICLES, DEFAULT_WALK_SIGMA
+from services.config.scenario import PROFILES, Scenario, load_scenario, revalidate
 
 V = TypeVar("V")
 REBUILD_HINT = "rebuild it with swarm record --recover BROKEN FIXED"
@@ -232,15 +233,15 @@ def add_run_arguments(p: argparse.ArgumentParser, per_cell: bool = False) -> Non
     p.add_argument("--runs", type=positive_int, help=f"runs per controller{cell} (default: the scenario's, 1000)")
     p.add_argument("--seed", type=int, help="master seed" + (", the same in every cell" if per_cell else "") + " (default: the scenario's, 0)")
     p.add_argument("--duration", type=positive_float, help="simulated seconds per run (default 60)")
-    p.add_argument("--particles", type=positive_int, help="particles per neighbour for bayesian (default 512)")
-    p.add_argument("--walk-sigma", type=nonneg_float, help="random walk of Eq. 11 [m/sqrt(s)] (default 0.1)")
+    p.add_argument("--particles", type=positive_int, help=f"particles per neighbour for bayesian (default {DEFAULT_PARTICLES})")
+    p.add_argument("--walk-sigma", type=nonneg_float, help=f"random walk of Eq. 11 [m/sqrt(s)] (default {DEFAULT_WALK_SIGMA:g})")
 
 
 def revalidated(scn: Scenario, changes: dict[str, object]) -> Scenario:
-    """Apply command-line overrides, then decode again so they obey the same constraints as a file."""
+    """Apply command-line overrides, validated by the same rules as a file (msgspec's bounds, then the scenario's checks)."""
     if not changes:
         return scn
-    return decode_scenario(encode_scenario(msgspec.structs.replace(scn, **changes)), "command line")
+    return revalidate(msgspec.structs.replace(scn, **changes), "command line")
 
 
 def resolve_scenario(args: argparse.Namespace) -> Scenario:

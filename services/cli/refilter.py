@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from agents.core.particle_belief import DEFAULT_PARTICLES
+
 from .common import REBUILD_HINT, CLIError, controllers, positive_int
 
 NAME = "refilter"
@@ -23,7 +25,7 @@ def _particle_counts(text: str) -> list[int]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", metavar="IN.mcap")
     p.add_argument("--controller", type=controllers, default=["bayesian", "motion", "ukf"], help="comma-separated (default bayesian,motion,ukf)")
-    p.add_argument("--particles", type=_particle_counts, default=[512], help="comma-separated particle counts for bayesian (default 512)")
+    p.add_argument("--particles", type=_particle_counts, default=[DEFAULT_PARTICLES], help=f"comma-separated particle counts for bayesian (default {DEFAULT_PARTICLES})")
     p.add_argument("--seed", type=int, help="seed of the filters' streams (default: the recording's)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/<name>-refilter)")
 

@@ -18,6 +18,7 @@ from agents.core.agent_step import CONTROLLERS, AgentConfig
 from agents.core.control_laws import LAWS, Gains, square_offsets
 from agents.core.graphs import GRAPH_KINDS, GraphError, make_graph
 from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
+from agents.core.particle_belief import DEFAULT_PARTICLES, DEFAULT_RESAMPLE_THRESHOLD, DEFAULT_WALK_SIGMA
 from agents.core.range_bearing import PAPER_MEASURED_COVARIANCE, RangeBearingNoise
 from agents.core.resampling import SCHEMES
 from agents.core.seeding import robot_index_from_name
@@ -88,11 +89,12 @@ class AgentSection(_Base):
     """The agents' estimator and control law."""
 
     law: Law = "rendezvous"
-    k_u: Positive = 0.5
-    k_omega: Positive = 2.0
-    particles: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = 512
-    walk_sigma: NonNegative = 0.1
-    resample_threshold: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.5
+    # the core's defaults (one home: agents/core), so a scenario file and a bare AgentConfig mean the same agent
+    k_u: Positive = Gains.k_u
+    k_omega: Positive = Gains.k_omega
+    particles: Annotated[int, msgspec.Meta(ge=1, le=1_000_000)] = DEFAULT_PARTICLES
+    walk_sigma: NonNegative = DEFAULT_WALK_SIGMA
+    resample_threshold: Annotated[float, msgspec.Meta(ge=0, le=1)] = DEFAULT_RESAMPLE_THRESHOLD
     resampling: Resampling = "systematic"
     # stop-and-go [s] (Remark 2); "default": 2 s for basic, none for the others; "none": never stop
     max_obs_age: Positive | Literal["default", "none"] = "default"
@@ -275,6 +277,21 @@ def decode_scenario(data: bytes | str, origin: str = "scenario") -> Scenario:
         raise ScenarioError(f"{origin}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{origin}: not valid TOML: {exc}") from None
+    return check_scenario(scn, origin)
+
+
+def revalidate(scn: Scenario, origin: str = "scenario") -> Scenario:
+    """A scenario built in code (a profile with changes: ``msgspec.structs.replace`` checks nothing) validated as a
+    file is: every field's bounds by ``msgspec.convert``, then :func:`check_scenario`."""
+    try:
+        scn = msgspec.convert(msgspec.to_builtins(scn), Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from None
+    return check_scenario(scn, origin)
+
+
+def check_scenario(scn: Scenario, origin: str = "scenario") -> Scenario:
+    """What a scenario's field types cannot say: its length in steps, its graph, poses and noise (ScenarioError naming the key)."""
     if scn.steps > MAX_STEPS:
         days = MAX_STEPS * scn.world.dt / 86400
         raise ScenarioError(

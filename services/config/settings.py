@@ -13,6 +13,7 @@ settings through :func:`convert` (or :func:`replace`): a Struct constructed dire
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
@@ -41,8 +42,16 @@ Endpoint = Annotated[str, msgspec.Meta(pattern=r"^.+:[0-9]{1,5}$", description="
 Name = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN, description="a robot or swarm name: letters, digits, _ and -")]
 
 
-def default(cls: type[msgspec.Struct], name: str) -> Any:
-    """The default of field ``name`` of settings class ``cls`` (what the command line shows and uses)."""
+def default(cls: type, name: str) -> Any:
+    """The default of field ``name`` of settings class ``cls`` (a Struct, or a dataclass such as an agent's settings):
+    what the command line shows and uses."""
+    if dataclasses.is_dataclass(cls):
+        f = {f.name: f for f in dataclasses.fields(cls)}[name]
+        if f.default is not dataclasses.MISSING:
+            return f.default
+        if f.default_factory is not dataclasses.MISSING:
+            return f.default_factory()
+        raise KeyError(f"{cls.__name__}.{name} has no default")
     for f in msgspec.structs.fields(cls):
         if f.name == name:
             if f.default is not msgspec.NODEFAULT:

@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.core.world import CONVERGED_RMSE, time_below
+from agents.settings import AgentSettings
 from agents.settings import host_groups as agent_groups
+from services.config.settings import default
 from services.config.scenario import Scenario, encode_scenario
 from services.launch.context import RunContext, check_run, cli, manifest
 from services.sim.simulator import SimResult, Simulator, SimulatorSettings
@@ -39,11 +41,11 @@ class LaunchSettings:
     tick_timeout: float = SimulatorSettings.tick_timeout
     wait_agents: float = SimulatorSettings.wait_agents
     log_level: str = "warning"
-    status_every: float = 10.0
+    status_every: float = default(AgentSettings, "status_every")  # [s] of the agents' status lines
     record: Path | None = None
     agent_extra: list[str] = field(default_factory=list)
     force: bool = False  # share an output folder another run holds
-    orphan_timeout: float = 30.0
+    orphan_timeout: float = default(AgentSettings, "orphan_timeout")
     view: str | None = None  # swarm sim --view HOST:PORT: the browser viewer (services/view) on the launcher's session
     agents_per_process: int = 1  # K > 1: one agent host process per K robots (r0..rK-1, rK..r2K-1, ...)
 

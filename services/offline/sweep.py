@@ -39,7 +39,7 @@ from pathlib import Path
 
 import msgspec
 
-from services.config.scenario import Scenario, ScenarioError, decode_scenario, encode_scenario
+from services.config.scenario import Scenario, ScenarioError, encode_scenario, revalidate
 from services.offline.executor import Executor
 from services.offline.experiment import (
     DEFAULT_BLOCK_RUNS,
@@ -124,7 +124,7 @@ def value_text(v: object) -> str:
 
 
 def with_values(base: Scenario, values: dict[str, object], origin: str) -> Scenario:
-    """``base`` with dotted keys set, then decoded again: the same constraints as a scenario file."""
+    """``base`` with dotted keys set, then validated again: the same constraints as a scenario file."""
 
     def replace(struct: msgspec.Struct, path: list[str], v: object) -> msgspec.Struct:
         head, rest = path[0], path[1:]
@@ -134,7 +134,7 @@ def with_values(base: Scenario, values: dict[str, object], origin: str) -> Scena
     for key, v in values.items():
         scn = replace(scn, key.split("."), v)  # type: ignore[assignment]
     try:
-        return decode_scenario(encode_scenario(scn), origin)
+        return revalidate(scn, origin)
     except ScenarioError as exc:
         raise SweepError(str(exc)) from None
 

@@ -39,13 +39,18 @@ import zenoh
 from agents.core.seeding import world_generators
 from agents.core.world import World, pairwise_rmse
 from agents.presence import claim
-from schemas.codec import CODECS, Rejections
+from schemas.codec import CODECS, Publication, Rejections
 from schemas.keys import Keys
+from agents.core.kinematics import DEADMAN_TIMEOUT
 from schemas.messages import Odometry, Pose, RangeBearing, Reading, Tick
 from services.config.scenario import Scenario
 from services.config.zenoh_config import connected
 
 log = logging.getLogger("swarm.simulator")
+
+
+def _not_declared(data: bytes) -> None:
+    raise RuntimeError("the simulator publishes inside its `with` block only")
 
 
 @dataclass
@@ -54,17 +59,17 @@ class SimulatorSettings:
     controller: str = "bayesian"  # selects the sensing-noise stream (agents.core.seeding)
     swarm: str = "demo"
     clock: str = "lockstep"
-    cmd_timeout: float = 0.5
-    tick_timeout: float = 2.0
+    cmd_timeout: float = DEADMAN_TIMEOUT  # [s] real time: a robot whose latest twist is older stops (the gateways' deadman too)
+    tick_timeout: float = 2.0  # [s] lockstep: the longest wait for a tick's twists
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
     max_outage: float = 300.0  # [s] the longest the run waits for a lost route to come back
     sensing: bool = True  # False (real time only): no readings; `swarm sense` makes them from the poses (mixed swarms)
+    speed: float = 1.0  # real-time factor (realtime clock only)
+    block: int = 0
 
     def __post_init__(self) -> None:
         if not self.sensing and self.clock == "lockstep":
             raise ValueError("sensing off needs the real-time clock: in lockstep every tick carries its robot's readings")
-    speed: float = 1.0  # real-time factor (realtime clock only)
-    block: int = 0
 
 
 @dataclass
@@ -139,7 +144,8 @@ class Simulator:
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
-        self.seq: dict[str, int] = {}
+        # every robot's odom, obs and pose publications (numbered: each key's seq counts from 0); their puts are set on entry
+        self._out = {name: {kind: Publication(kind, _not_declared) for kind in ("odom", "obs", "pose")} for name in self.names}
 
     # --------------------------------------------------------------- callbacks (never block)
 
@@ -163,11 +169,6 @@ class Simulator:
 
     # --------------------------------------------------------------- publishing
 
-    def _next_seq(self, key: str) -> int:
-        v = self.seq.get(key, 0)
-        self.seq[key] = v + 1
-        return v
-
     def state_messages(self, obs, tick: int | None) -> list[tuple[int, str, Odometry | RangeBearing | Pose]]:
         """This instant's messages, in publishing order: per robot (index i, kind, message) its ``odom``, its ``obs``
         (with sensing on; ``tick``: the lockstep step they belong to) and its ``pose``. Each takes its key's next seq.
@@ -177,34 +178,29 @@ class Simulator:
         pose = w.pose[0]
         out: list[tuple[int, str, Odometry | RangeBearing | Pose]] = []
         for i, name in enumerate(self.names):
+            pubs = self._out[name]
             x, y, th = (float(v) for v in pose[i])
             u, om = self.applied[i]
-            out.append((i, "odom", Odometry(robot=name, t=t, seq=self._next_seq(name + "/odom"), u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)))
+            out.append((i, "odom", pubs["odom"].next(robot=name, t=t, u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)))  # type: ignore[arg-type]
             if self.s.sensing:
                 readings = [
                     Reading(neighbor=self.names[int(w.slot_neighbor[i, obs.slot[m]])], t=t, range=float(obs.z[m, 0]), bearing=float(obs.z[m, 1]))
                     for m in np.flatnonzero(obs.agent == i)
                 ]
-                out.append((i, "obs", RangeBearing(robot=name, t=t, seq=self._next_seq(name + "/obs"), readings=readings, tick=tick)))
-            out.append((i, "pose", self._pose_message(i, name)))
+                out.append((i, "obs", pubs["obs"].next(robot=name, t=t, readings=readings, tick=tick)))  # type: ignore[arg-type]
+            out.append((i, "pose", pubs["pose"].next(robot=name, t=t, x=x, y=y, theta=th, source="sim")))  # type: ignore[arg-type]
         return out
 
     def _publish_state(self, obs, tick: int | None) -> None:
         """Every robot's odometry, readings (``tick``: the lockstep step they belong to) and pose at this instant."""
-        slot = {"odom": 0, "obs": 1, "pose": 2}
         for i, kind, msg in self.state_messages(obs, tick):
-            self._pub[self.names[i]][slot[kind]].put(CODECS[kind].encode(msg))
-
-    def _pose_message(self, i: int, name: str) -> Pose:
-        x, y, th = (float(v) for v in self.world.pose[0, i])
-        return Pose(robot=name, t=self.world.t, seq=self._next_seq(name + "/pose"), x=x, y=y, theta=th, source="sim")
-
-    def _publish_pose(self, i: int, name: str) -> None:
-        self._pub[name][2].put(CODECS["pose"].encode(self._pose_message(i, name)))
+            self._out[self.names[i]][kind].publish(msg)
 
     def _publish_poses(self) -> None:
+        w = self.world
         for i, name in enumerate(self.names):
-            self._publish_pose(i, name)
+            x, y, th = (float(v) for v in w.pose[0, i])
+            self._out[name]["pose"].send(robot=name, t=w.t, x=x, y=y, theta=th, source="sim")
 
     def _decode_twist(self, key: str, payload: bytes):
         try:
@@ -232,7 +228,9 @@ class Simulator:
             def publisher(key: str) -> zenoh.Publisher:
                 return stack.enter_context(self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK))
 
-            self._pub = {n: (publisher(k.odom(n)), publisher(k.obs(n)), publisher(k.pose(n))) for n in self.names}
+            for n in self.names:
+                for kind, pub in self._out[n].items():
+                    pub.put = publisher(k.robot(n, kind)).put
             self._clock = publisher(k.clock())
             # its own robots' commands only: in a mixed swarm the real robots' twists are the gateways' business
             for n in self.names:
