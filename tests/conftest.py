@@ -158,3 +158,19 @@ def zenohd_image(image: dict[str, object]) -> dict[str, object]:
     from tests.docker_env import ZENOHD_IMAGE, make_image
 
     return make_image("zenohd-image", ZENOHD_IMAGE)
+
+
+@pytest.fixture
+def bus():  # type: ignore[no-untyped-def]
+    """A router on a free loopback port and two client sessions of it: (a, b, endpoint)."""
+    import zenoh
+
+    from services.config.runtime import free_tcp_port
+    from services.config.zenoh_config import ZenohOptions, make_config
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with zenoh.open(make_config(ZenohOptions(mode="router", listen=(endpoint,)))):
+        with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as a, zenoh.open(
+            make_config(ZenohOptions(mode="client", connect=(endpoint,)))
+        ) as b:
+            yield a, b, endpoint

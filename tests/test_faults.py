@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import queue
 import re
 import signal
 import subprocess
@@ -20,13 +19,10 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from processes import PR_SET_CHILD_SUBREAPER, ProcessTree, children_of, cmdline
-from schemas.codec import CODECS, Rejections
-from schemas.keys import Keys
+from waiting import wait_for_step
 from services.config.runtime import free_tcp_port
-from services.config.zenoh_config import ZenohOptions, make_config
 
 SWARM = [sys.executable, "-m", "services.cli"]
 UP_WITHIN = 30.0  # [s] fresh interpreters import numpy and zenoh: slow on a loaded 2-core machine
@@ -89,23 +85,7 @@ def write_scenario(tmp_path: Path, text: str, robots: int) -> Path:
     return f
 
 
-def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
-    """Watch the swarm's clock through a client session of the test until a tick of ``step`` or later;
-    that tick's step. The session is closed before returning (the router is still there then)."""
-    ticks: queue.Queue[bytes] = queue.Queue()
-    key = Keys(swarm).clock()
-    rej = Rejections()
-    deadline = time.monotonic() + timeout
-    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.declare_subscriber(
-        key, lambda sample: ticks.put(sample.payload.to_bytes())
-    ):
-        while True:
-            try:
-                tick = CODECS["clock"].decode(ticks.get(timeout=max(0.01, deadline - time.monotonic())), key, rej)
-            except queue.Empty:
-                pytest.fail(f"no tick of step {step} or later on {key} within {timeout:g} s")
-            if tick is not None and tick.step >= step:
-                return tick.step
+
 
 
 def start_router(procs, endpoint: str):  # type: ignore[no-untyped-def]

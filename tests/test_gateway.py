@@ -10,7 +10,6 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
 
 import msgspec
 import pytest
@@ -25,7 +24,7 @@ from services.real.drive import DriveModel, DriveSettings
 from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 from services.real.gateways.khepera import Gateway, GatewaySettings
 from services.real.protocols.khepera import UNITS_PER_MMS, twist_to_wheels
-from waiting import wait_for
+from waiting import running, wait_for
 
 SWARM = [sys.executable, "-m", "services.cli"]
 UNITS_PER_M = 1000.0 * UNITS_PER_MMS  # motor units per m/s of wheel speed
@@ -87,29 +86,6 @@ def test_a_non_finite_twist_is_refused_and_changes_nothing() -> None:
 
 
 # ------------------------------------------------------------------ the gateway in this process
-
-
-@contextmanager
-def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-untyped-def]
-    stop = threading.Event()
-    th = threading.Thread(target=target, args=(*args, stop), daemon=True)
-    th.start()
-    try:
-        yield stop
-    finally:
-        stop.set()
-        th.join(timeout=10)
-        assert not th.is_alive()
-
-
-@pytest.fixture
-def bus() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with zenoh.open(make_config(ZenohOptions(mode="router", listen=(endpoint,)))):
-        with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as a, zenoh.open(
-            make_config(ZenohOptions(mode="client", connect=(endpoint,)))
-        ) as b:
-            yield a, b, endpoint
 
 
 @pytest.mark.realtime

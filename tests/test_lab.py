@@ -19,57 +19,21 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from labs import EXAMPLE, example_lab, write_lab
 
-from services.config.lab import Lab, LabError, decode_lab, encode_lab, load_lab
-from services.config.runtime import free_tcp_port
-from services.real.fakes.lab import FakeLab, FakeLabSettings
-from services.launch.lab import fake_ports
-from services.real.protocols.swistrack import NmeaParser
+from services.config.lab import Lab, LabError, decode_lab, load_lab
 from services.config.settings import convert
+from services.launch.lab import fake_ports
+from services.real.fakes.lab import FakeLab, FakeLabSettings
+from services.real.protocols.swistrack import NmeaParser
 from services.real.trackers.swistrack import SwisTrackMapper, TrackerSettings
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "labs" / "mixed-2real-2sim.toml"
 SWARM = [sys.executable, "-m", "services.cli"]
-
-
-def free_port_run(n: int) -> int:
-    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (the fake lab's Khepera endpoints)."""
-    for _ in range(50):
-        base = free_tcp_port()
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free ports")
 
 
 def example_on_free_ports(**changes: object) -> Lab:
     """The shipped example lab, its endpoints moved to free ports (and any top-level field changed)."""
-    lab = load_lab(EXAMPLE)
-    base = free_port_run(len(lab.real()))
-    robots = []
-    i = 0
-    for r in lab.robots:
-        if r.kind == "real":
-            r = msgspec.structs.replace(r, khepera=f"127.0.0.1:{base + i}")
-            i += 1
-        robots.append(r)
-    tracker = msgspec.structs.replace(lab.tracker, swistrack=f"127.0.0.1:{free_tcp_port()}")
-    return msgspec.structs.replace(lab, robots=robots, tracker=tracker, swarm=f"lab{free_tcp_port()}", **changes)
-
-
-def write_lab(tmp_path: Path, lab: Lab) -> Path:
-    path = tmp_path / "lab.toml"
-    path.write_text(encode_lab(lab))
-    return path
+    return example_lab(**changes)
 
 
 def last_counters(log: Path, marker: str) -> dict[str, int]:

@@ -9,8 +9,6 @@ this test's, so what their wheels were last told is read from the robots themsel
 
 from __future__ import annotations
 
-import os
-import signal
 import socket
 import sys
 import threading
@@ -19,63 +17,31 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import pytest
-
+from labs import example_lab, free_port_run, write_lab
 from processes import ProcessTree, children_of, cmdline, reap, subreaper
-from services.config.lab import encode_lab, load_lab
+from waiting import wait_for
+
 from services.config.runtime import free_tcp_port
 from services.config.settings import convert
 from services.real.fakes.lab import FakeLab, FakeLabSettings
-from waiting import wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]  # real-time labs and runs of many processes, each launcher killed
 SWARM = [sys.executable, "-m", "services.cli"]
-EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "labs" / "mixed-2real-2sim.toml"
 UP_WITHIN = 90.0  # [s] eleven fresh interpreters on a loaded 2-core machine
 GONE_WITHIN = 10.0  # [s] after the launcher's SIGKILL: a gateway's zero command, every session closed
 
 
 def lab_file(tmp_path: Path, swistrack: int, khepera_base: int) -> Path:
-    """The shipped example at these endpoints."""
-    lab = load_lab(EXAMPLE)
-    robots, i = [], 0
-    for r in lab.robots:
-        if r.kind == "real":
-            r = msgspec.structs.replace(r, khepera=f"127.0.0.1:{khepera_base + i}")
-            i += 1
-        robots.append(r)
-    tracker = msgspec.structs.replace(lab.tracker, swistrack=f"127.0.0.1:{swistrack}")
-    lab = msgspec.structs.replace(lab, robots=robots, tracker=tracker, duration=600.0)
-    path = tmp_path / "lab.toml"
-    path.write_text(encode_lab(lab))
-    return path
-
-
-def free_run(n: int) -> int:
-    """The first of ``n`` consecutive free ports on 127.0.0.1."""
-    for _ in range(50):
-        base = free_tcp_port()
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + k))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free ports")
+    """The shipped example at these endpoints, long enough to be killed."""
+    return write_lab(tmp_path, example_lab(swistrack, khepera_base, duration=600.0))
 
 
 @contextmanager
 def fake_robots(robots: list[str], poses: dict[str, tuple[float, float, float]]) -> Iterator[FakeLab]:
     """The lab's robots and camera, in this test: the launcher's children drive them."""
-    base = free_run(len(robots))
+    base = free_port_run(len(robots))
     s = convert({"robots": robots, "poses": poses, "swistrack_port": 0, "khepera_ports": {r: base + k for k, r in enumerate(robots)},
                  "ids": {"r0": 8, "r1": 11}, "units": "mm"}, FakeLabSettings)  # fmt: skip
     stop = threading.Event()
@@ -133,7 +99,7 @@ def test_a_killed_lab_takes_every_child_with_it_and_the_wheels_stop(procs, tmp_p
 
 
 def test_a_killed_dry_run_frees_its_ports_for_the_next(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    base, track = free_run(2), free_tcp_port()
+    base, track = free_port_run(2), free_tcp_port()
     path = lab_file(tmp_path, track, base)
     lab = procs.start([*SWARM, "lab", "--fake", str(path), "--out", str(tmp_path / "out"), "--quiet", "--log-level", "info"])
     lab.wait_for_line("every robot seen", stream="stderr", timeout=UP_WITHIN)

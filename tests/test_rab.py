@@ -27,7 +27,7 @@ from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 from services.real.gateways.khepera import Gateway, GatewaySettings
 from services.real.protocols.swistrack import encode_line
 from services.real.protocols.rab import COUNTERS, MAX_LINE, BoardReading, RabParser
-from waiting import wait_for
+from waiting import running, wait_for
 
 SWARM = [sys.executable, "-m", "services.cli"]
 DROPS = ("bad_checksum", "malformed", "overlong", "unknown")  # every line is a reading or exactly one of these
@@ -246,29 +246,6 @@ def test_refusals(capsys: pytest.CaptureFixture[str], extra: list[str], needle: 
 
 
 @contextmanager
-def running(target, *args) -> Iterator[threading.Event]:  # type: ignore[no-untyped-def]
-    stop = threading.Event()
-    th = threading.Thread(target=target, args=(*args, stop), daemon=True)
-    th.start()
-    try:
-        yield stop
-    finally:
-        stop.set()
-        th.join(timeout=10)
-        assert not th.is_alive()
-
-
-@pytest.fixture
-def bus() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with zenoh.open(make_config(ZenohOptions(mode="router", listen=(endpoint,)))):
-        with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as a, zenoh.open(
-            make_config(ZenohOptions(mode="client", connect=(endpoint,)))
-        ) as b:
-            yield a, b
-
-
-@contextmanager
 def board_server(port: int) -> Iterator[socket.socket]:
     """The fake board's listening socket on 127.0.0.1:``port`` (a serial-to-TCP bridge's side)."""
     server = socket.create_server(("127.0.0.1", port))  # SO_REUSEADDR: a restart gets the same port at once
@@ -278,7 +255,7 @@ def board_server(port: int) -> Iterator[socket.socket]:
 
 
 def test_gateway_publishes_board_readings_as_obs_and_reconnects(bus) -> None:  # type: ignore[no-untyped-def]
-    gw_session, test_session = bus
+    gw_session, test_session, _ = bus
     kport, bport = free_tcp_port(), free_tcp_port()
     fake = FakeKhepera(FakeKheperaSettings(port=kport))
     # 5 -> r0: a map shared by the swarm's gateways lists this robot too

@@ -28,7 +28,7 @@ from schemas.codec import CODECS, Rejections, encode
 from schemas.keys import Keys
 from schemas.messages import Odometry, Pose, Twist
 from services.config.runtime import free_tcp_port
-from services.config.scenario import PROFILES, WorldSection
+from services.config.scenario import PROFILES
 from services.config.zenoh_config import ZenohOptions, make_config
 from services.sim.simulator import SimResult, Simulator, SimulatorSettings
 from waiting import wait_until_matched

@@ -17,7 +17,6 @@ Every wait is on a line, a tick or a process exit, with a generous deadline (a l
 from __future__ import annotations
 
 import os
-import queue
 import subprocess
 import sys
 import time
@@ -25,13 +24,10 @@ from pathlib import Path
 
 import msgspec
 import pytest
-import zenoh
 
-from schemas.codec import CODECS, Rejections
-from schemas.keys import Keys
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, encode_scenario
-from services.config.zenoh_config import ZenohOptions, make_config
+from waiting import wait_for_step
 
 SWARM_CLI = [sys.executable, "-m", "services.cli"]
 UP_WITHIN = 60.0  # [s] fresh interpreters import numpy and zenoh: slow on a loaded machine
@@ -108,23 +104,7 @@ def test_agents_leave_on_the_stop_tick_with_status_0(procs, tmp_path: Path) -> N
         assert not stderr_with(a, "token has been gone") and "Traceback" not in a.output(), a.output()
 
 
-def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
-    """The step of the first tick on the swarm's clock at ``step`` or later, watched from a client session of the test."""
-    ticks: queue.Queue[bytes] = queue.Queue()
-    key = Keys(swarm).clock()
-    rej = Rejections()
-    deadline = time.monotonic() + timeout
-    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.declare_subscriber(
-        key, lambda sample: ticks.put(sample.payload.to_bytes())
-    ):
-        while True:
-            try:
-                tick = CODECS["clock"].decode(ticks.get(timeout=max(0.01, deadline - time.monotonic())), key, rej)
-            except queue.Empty:
-                pytest.fail(f"no tick of step {step} or later on {key} within {timeout:g} s")
-            if tick is not None and tick.step >= step:
-                assert not tick.stop
-                return tick.step
+
 
 
 @pytest.mark.slow

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import pytest
 import zenoh
@@ -34,3 +36,41 @@ def wait_until_matched(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
     finally:
         listener.undeclare()
 
+
+@contextmanager
+def running(target: Callable[..., object], *args: object) -> Iterator[threading.Event]:
+    """``target(*args, stop)`` in a thread for the ``with`` block; its stop event set and the thread joined (10 s at most) after."""
+    stop = threading.Event()
+    th = threading.Thread(target=target, args=(*args, stop), daemon=True)
+    th.start()
+    try:
+        yield stop
+    finally:
+        stop.set()
+        th.join(timeout=10)
+        assert not th.is_alive(), f"{target} still running 10 s after its stop"
+
+
+def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
+    """Watch the swarm's clock from a client session of the test until a tick of ``step`` or later; that tick's step
+    (the session is closed before returning). Fails when no such tick comes within ``timeout`` s, or the run's stop
+    tick comes first."""
+    from schemas.codec import CODECS, Rejections
+    from schemas.keys import Keys
+    from services.config.zenoh_config import ZenohOptions, make_config
+
+    ticks: queue.Queue[bytes] = queue.Queue()
+    key = Keys(swarm).clock()
+    rej = Rejections()
+    deadline = time.monotonic() + timeout
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.declare_subscriber(
+        key, lambda sample: ticks.put(sample.payload.to_bytes())
+    ):
+        while True:
+            try:
+                tick = CODECS["clock"].decode(ticks.get(timeout=max(0.01, deadline - time.monotonic())), key, rej)
+            except queue.Empty:
+                pytest.fail(f"no tick of step {step} or later on {key} within {timeout:g} s")
+            if tick is not None and tick.step >= step:
+                assert not tick.stop, f"the run ended (stop tick at step {tick.step}) before step {step} was watched"
+                return tick.step

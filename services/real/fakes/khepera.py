@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 from agents.core.kinematics import KHEPERA3_AXLE
+from services.real.fakes.listener import Listener
 from services.real.protocols.khepera import METRES_PER_TICK, UNITS_PER_MMS
 
 log = logging.getLogger("swarm.fake-khepera")
@@ -42,7 +43,7 @@ class FakeKheperaSettings:
     encoder_start: int = 0  # ticks (a value near 2**31 exercises the wrap-around)
 
 
-class FakeKhepera:
+class FakeKhepera(Listener):
     """``with`` binds the socket (``port``), ``serve(stop)`` answers; ``pose()`` and ``speeds`` tell the truth."""
 
     def __init__(self, s: FakeKheperaSettings) -> None:
@@ -62,13 +63,11 @@ class FakeKhepera:
         self._conn: socket.socket | None = None
 
     def __enter__(self) -> "FakeKhepera":
-        self.sock = socket.create_server((self.s.host, self.s.port))
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
+        self._listen(self.s.host, self.s.port)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.sock.close()
+        self.close()
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -128,13 +127,8 @@ class FakeKhepera:
         return None
 
     def serve(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            try:
-                conn, _ = self.sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
+        while (client := self.accept(stop)) is not None:
+            conn, _ = client
             self.connections += 1
             self._conn = conn
             with conn:

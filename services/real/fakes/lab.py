@@ -27,6 +27,7 @@ import numpy as np
 
 from services.config.settings import Finite, Name, Settings
 from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
+from services.real.fakes.listener import Listener
 from services.real.protocols.swistrack import LAYOUTS, encode_line
 
 log = logging.getLogger("swarm.fake-lab")
@@ -86,7 +87,7 @@ def particle_line(layout: str, pid: int, x: float, y: float, theta: float, units
     return encode_line("PARTICLE", pid, xi, yi, xw, yw, 300.0, th, 0.8)  # area [px^2] and compactness: plausible
 
 
-class LiveSwisTrack:
+class LiveSwisTrack(Listener):
     """A SwisTrack server streaming the given robots' poses; ``with`` binds it, ``serve(stop)`` streams."""
 
     def __init__(self, s: FakeLabSettings, kheperas: dict[str, FakeKhepera], rng: np.random.Generator) -> None:
@@ -100,9 +101,7 @@ class LiveSwisTrack:
         self._lock = threading.Lock()
 
     def __enter__(self) -> "LiveSwisTrack":
-        self.sock = socket.create_server((self.s.host, self.s.swistrack_port))
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
+        self._listen(self.s.host, self.s.swistrack_port)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -110,7 +109,7 @@ class LiveSwisTrack:
             for c in self.clients:
                 c.close()
             self.clients.clear()
-        self.sock.close()
+        self.close()
 
     def step_bytes(self) -> bytes:
         """The next tracking step: every robot's true pose, blurred by the camera."""
@@ -130,13 +129,8 @@ class LiveSwisTrack:
         return b"".join(lines)
 
     def _accept(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            try:
-                conn, addr = self.sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
+        while (client := self.accept(stop)) is not None:
+            conn, addr = client
             conn.settimeout(SEND_TIMEOUT)
             with self._lock:
                 self.clients.append(conn)

@@ -17,6 +17,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.real.fakes.listener import Listener
+
 log = logging.getLogger("swarm.fake-swistrack")
 STEP_STOP = b"$STEP_STOP*55\r\n"
 
@@ -48,7 +50,7 @@ class FakeSwisTrackSettings:
     loop: bool = False
 
 
-class FakeSwisTrack:
+class FakeSwisTrack(Listener):
     """The server; ``with`` binds it (so ``port`` is known, 0 picks a free one), ``serve(stop)`` runs it."""
 
     def __init__(self, s: FakeSwisTrackSettings) -> None:
@@ -59,21 +61,16 @@ class FakeSwisTrack:
         self.clients = 0
 
     def __enter__(self) -> "FakeSwisTrack":
-        self.sock = socket.create_server((self.s.host, self.s.port))
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
+        self._listen(self.s.host, self.s.port)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.sock.close()
+        self.close()
 
     def serve(self, stop: threading.Event) -> None:
         threads = []
-        while not stop.is_set():
-            try:
-                conn, addr = self.sock.accept()
-            except TimeoutError:
-                continue
+        while (client := self.accept(stop)) is not None:
+            conn, addr = client
             self.clients += 1
             log.info("client %s:%d connected", *addr[:2])
             t = threading.Thread(target=self._stream, args=(conn, stop), daemon=True)
