@@ -514,3 +514,10 @@ def test_the_tracker_refuses_impossible_options_before_it_connects(capsys, args:
 def test_the_gateway_refuses_limits_that_would_leave_a_robot_unsafe(capsys, args: list[str], needle: str) -> None:  # type: ignore[no-untyped-def]
     """`swarm gateway --odom-rate 1e-9 --cmd-timeout 1e9` was accepted: a deadman that never fires."""
     assert_refused(swarm(capsys, "gateway", "--robot", "r0", "--khepera", "127.0.0.1:9", *args), "gateway", needle)
+
+
+@pytest.mark.parametrize(("expect", "needle"), [("r0/agnet", "r0's roles are agent, gateway, not 'agnet'"), ("world/agent", "world's roles are simulator")])
+def test_a_health_check_for_a_role_nobody_declares_is_refused(capsys, expect: str, needle: str) -> None:  # type: ignore[no-untyped-def]
+    """`swarm status --expect` takes its roles from the one roles table (schemas.keys): a misspelt compose health
+    check would be unhealthy forever."""
+    assert_refused(swarm(capsys, "status", "--expect", expect), "status", needle, flag_error=True)

@@ -17,9 +17,17 @@ DESCRIPTION = (
 
 
 def _expected(text: str) -> str:
+    """ROBOT/ROLE or SWARM/ROBOT/ROLE, the role one of the roles table's (a robot's: agent, gateway; the world's:
+    simulator, sense, tracker, recorder, viewer): a misspelt health check is refused, not forever unhealthy."""
+    from schemas.keys import ROBOT_ROLES, WORLD, WORLD_ROLES
+
     parts = text.split("/")
     if len(parts) not in (2, 3) or not all(parts):
         raise argparse.ArgumentTypeError(f"expected ROBOT/ROLE (e.g. r0/agent, world/simulator) or SWARM/ROBOT/ROLE, got {text!r}")
+    robot, role = parts[-2], parts[-1]
+    roles = WORLD_ROLES if robot == WORLD else ROBOT_ROLES
+    if role not in roles:
+        raise argparse.ArgumentTypeError(f"{text!r}: {robot}'s roles are {', '.join(roles)}, not {role!r}")
     return text
 
 
