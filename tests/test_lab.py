@@ -186,6 +186,8 @@ def test_a_mixed_swarm_of_fake_real_and_simulated_robots_converges(procs, tmp_pa
     for r in ("r0", "r1"):
         gw = last_counters(out / "logs" / f"gateway-{r}.log", "gateway counters:")
         assert gw["twists"] > 200 and gw["missing_replies"] == 0 and gw["odometry"] > 500, gw
+        # the agents ask 0.3 m/s from standstill at once: the drive model's acceleration limit ramps it
+        assert gw["limited_commands"] >= 3 and gw["deadman_stops"] == 0, gw
     tracker = (out / "logs" / "tracker.log").read_text()
     assert "unknown_ids 0" in tracker and "nmea_bad_checksum 0" in tracker
     # every agent saw readings of its three neighbours, made by swarm sense from the poses
