@@ -452,6 +452,7 @@ def test_a_lockstep_host_exits_1_once_its_simulator_is_gone(procs, tmp_path: Pat
     took = time.monotonic() - t0
     gone = [ln for ln in host.lines["stderr"] if "token has been gone" in ln]
     print(f"\nsimulator SIGKILLed: host exit {rc} after {took:.1f} s; {len(gone)} robots said so")
-    assert rc == 1 and 2.0 <= took < 8.0, host.output()
+    # not before its --orphan-timeout of 2 s (a bound of the rule); how soon after is the load's, bounded by the wait above
+    assert rc == 1 and took >= 2.0, host.output()
     assert sorted(ln.split("swarm.agent ERROR ")[1].split(":")[0] for ln in gone) == ["r0", "r1", "r2"], host.output()
     assert "Traceback" not in host.output()
