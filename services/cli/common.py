@@ -6,6 +6,7 @@ Nothing here knows what a command does; it only turns text on the command line i
 from __future__ import annotations
 
 import argparse
+import re
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -200,7 +201,10 @@ def settings_from_args(cls: type[V], args: argparse.Namespace, names: dict[str, 
     try:
         return convert(data, cls, "command line" if not getattr(args, "settings", None) else f"{args.settings} and the command line")  # type: ignore[arg-type]
     except SettingsError as exc:
-        raise CLIError(str(exc)) from None
+        # name the flag beside the field: `$.reply_timeout` is what --reply-timeout set
+        flags = {field: dest for dest, field in (names.items() if isinstance(names, dict) else ((n, n) for n in names))}
+        text = re.sub(r"`\$\.([a-z_]+)`", lambda m: f"`{m.group(1)}`" + (f" (--{flags[m.group(1)].replace('_', '-')})" if m.group(1) in flags else ""), str(exc))
+        raise CLIError(text) from None
 
 
 def help_default(cls: type, name: str, unit: str = "") -> str:
