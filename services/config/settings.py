@@ -7,7 +7,7 @@ launcher hands a child its settings whole, as a TOML file (:func:`write_settings
 ``--settings FILE``), never as flags rendered from the values. Unknown keys are refused
 (``forbid_unknown_fields``), constraints are ``msgspec.Meta`` bounds (NaN fails every bound), and the
 rest is each Struct's ``__post_init__``: one line naming the key when something is wrong. Build
-settings through :func:`convert` (or :func:`replace`): a Struct constructed directly runs its
+settings through :func:`convert`: a Struct constructed directly runs its
 ``__post_init__`` but not its ``Meta`` bounds.
 """
 
@@ -68,18 +68,6 @@ def convert(data: Any, cls: type[S], origin: str = "settings") -> S:
         return msgspec.convert(data, cls, strict=False)
     except msgspec.ValidationError as exc:
         raise SettingsError(f"{origin}: {exc}") from None
-
-
-def replace(obj: S, origin: str = "settings", **changes: Any) -> S:
-    """``obj`` with ``changes``, validated again as a whole (the same rules as a file; no text round trip)."""
-    data = msgspec.structs.asdict(obj)
-    data.update(changes)
-    return convert(_builtins(data), type(obj), origin)
-
-
-def _builtins(v: Any) -> Any:
-    # nested Structs inside asdict()'s dict: convert accepts Structs of the right type, but a dict keeps it simple
-    return msgspec.to_builtins(v) if isinstance(v, (dict, list, tuple, msgspec.Struct)) else v
 
 
 def to_toml(obj: msgspec.Struct) -> str:

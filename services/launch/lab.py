@@ -34,11 +34,12 @@ import numpy as np
 import zenoh
 
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
+from agents.settings import AgentSettings
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
 from services.config.lab import Lab, LabError, encode_lab, parse_endpoint
 from services.config.scenario import encode_scenario
-from services.config.settings import replace, to_toml
+from services.config.settings import default, to_toml
 from services.launch.context import ChildProcesses, RunContext, check_run, cli, manifest
 
 log = logging.getLogger("swarm.lab")
@@ -56,7 +57,7 @@ class LabSettings:
     log_level: str = "info"  # of the lab's processes (their logs are files)
     force: bool = False
     start_timeout: float = 60.0  # [s] for every robot's first pose
-    status_every: float = 10.0
+    status_every: float = default(AgentSettings, "status_every")  # [s] of the agents' status lines (the services': the lab file's)
     view: str | None = None  # swarm lab --view HOST:PORT: the browser viewer (services/view) on the lab's session
 
 
@@ -130,12 +131,11 @@ def commands(s: LabSettings, run: RunContext, agents_file: Path, sim_file: Path 
         groups.append(("fake lab", {"fake-lab": cli("fake-lab", "--settings", str(fake), "--log-level", level)}))
     services: dict[str, list[str]] = {}
     if real:
-        tracker = replace(lab.tracker_settings(), "tracker", status_every=s.status_every)
-        services["tracker"] = cli("tracker", "--settings", str(run.file("tracker.toml", to_toml(tracker))), *bus)
+        services["tracker"] = cli("tracker", "--settings", str(run.file("tracker.toml", to_toml(lab.tracker_settings()))), *bus)
         for r in real:
-            gw = replace(lab.gateway_settings(r), r.name, status_every=s.status_every)
-            services[f"gateway-{r.name}"] = cli("gateway", "--settings", str(run.file(f"gateway-{r.name}.toml", to_toml(gw))), *bus)
-    sense = run.file("sense.toml", to_toml(replace(lab.sensing.options(), "sensing", status_every=s.status_every)))
+            gw = to_toml(lab.gateway_settings(r))
+            services[f"gateway-{r.name}"] = cli("gateway", "--settings", str(run.file(f"gateway-{r.name}.toml", gw)), *bus)
+    sense = run.file("sense.toml", to_toml(lab.sensing.options()))
     services["sense"] = cli("sense", "--scenario", str(agents_file), "--settings", str(sense), "--swarm", lab.swarm, *bus)
     groups.append(("service", services))
     agents = {
