@@ -280,3 +280,29 @@ def _pid_of(needle: str, missing_ok: bool = False) -> int | None:
         return None
     pytest.fail(f"no process with {needle!r}")
 
+
+
+def test_a_real_robot_sets_its_own_gateway_fields_and_board_and_every_child_gets_them_whole(tmp_path: Path) -> None:
+    """Once a lab file could not set a robot's wheel signs, motor units or range-and-bearing board (the launcher
+    rendered a few fields into flags); now a robot's own `gateway` table goes over `[gateway]`, its `rab` is its
+    board, and the settings file its gateway reads back is the whole of it."""
+    from services.config.settings import load_settings
+    from services.real.gateways.khepera import GatewaySettings
+
+    text = EXAMPLE.read_text().replace(
+        'khepera = "127.0.0.1:4001"',
+        'khepera = "127.0.0.1:4001"\nfirmware3 = true\ngateway = { left_sign = -1, reply_timeout = 0.5 }\nrab = { endpoint = "127.0.0.1:4100", ids = { 3 = "r0" } }',
+    ).replace("[gateway]\n", "[gateway]\nmax_accel = 0.5\n")
+    lab = decode_lab(text, "lab.toml")
+    r0, r1 = lab.real()
+    g0, g1 = lab.gateway_settings(r0), lab.gateway_settings(r1)
+    assert (g0.left_sign, g0.reply_timeout, g0.units_per_mms, g0.rab) == (1, 0.2, 144.01, None)
+    assert (g1.left_sign, g1.reply_timeout, g1.units_per_mms, g1.max_accel) == (-1, 0.5, 218.72, 0.5) and g0.max_accel == 0.5
+    assert g1.rab is not None and (g1.rab.endpoint, g1.rab.ids) == ("127.0.0.1:4100", {3: "r0"})
+    from services.config.settings import write_settings
+
+    assert load_settings(write_settings(g1, tmp_path / "gw.toml"), GatewaySettings) == g1
+    with pytest.raises(LabError, match=re.escape("robots[1].gateway") + ".*cmd_timeout"):
+        decode_lab(text.replace("left_sign = -1", "cmd_timeout = 9.0"), "lab.toml")
+    with pytest.raises(LabError, match=re.escape("robots[1].gateway") + ".*unknown field `wheel_sign`"):
+        decode_lab(text.replace("left_sign = -1", "wheel_sign = -1"), "lab.toml")
