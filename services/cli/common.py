@@ -215,6 +215,18 @@ def help_default(cls: type, name: str, unit: str = "") -> str:
     return f"(default {v:g}{' ' + unit if unit else ''})" if isinstance(v, float) else f"(default {v}{' ' + unit if unit else ''})"
 
 
+def check_view(where: str | None) -> None:
+    """``--view HOST:PORT`` of a launcher: an address that cannot be served is refused before anything starts."""
+    if where is None:
+        return
+    from services.view.server import ViewError, check_http
+
+    try:
+        check_http(where, "--view")
+    except ViewError as exc:
+        raise CLIError(str(exc)) from None
+
+
 def add_swarm_argument(p: argparse.ArgumentParser, default: str | None = "demo", help: str | None = None) -> None:
     p.add_argument("--swarm", type=swarm_name, default=default, metavar="NAME", help=help or f"swarm name in the keys (default {default})")
 

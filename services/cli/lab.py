@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import add_log_level, positive_float
+from .common import add_log_level, check_view, positive_float
 
 NAME = "lab"
 HELP = "run a real or mixed swarm from a lab file (tracker, gateways, simulator, sensing, agents); --fake for a dry run"
@@ -67,13 +67,7 @@ def run(args: argparse.Namespace) -> int:
         check_settings(settings)
     except ValueError as exc:  # LabError and PathError included
         raise CLIError(str(exc)) from None
-    if args.view is not None:  # --view: an address that cannot be served is refused before anything starts
-        from services.view.server import ViewError, check_http
-
-        try:
-            check_http(args.view, "--view")
-        except ViewError as exc:
-            raise CLIError(str(exc)) from None
+    check_view(args.view)
     real, sim = len(lab.real()), len(lab.simulated())
     print(
         f"swarm lab {lab.name}: {real} real + {sim} simulated robots ({lab.controller}), "

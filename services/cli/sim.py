@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import CLIError, add_log_level, add_swarm_argument, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
+from .common import CLIError, add_log_level, add_swarm_argument, check_view, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
 
 NAME = "sim"
 HELP = "the main job: embedded router + simulator + one agent process per robot (or per K robots), with progress and a summary"
@@ -79,13 +79,7 @@ def run(args: argparse.Namespace) -> int:
         check_settings(settings)
     except ValueError as exc:  # PathError included
         raise CLIError(str(exc)) from None
-    if args.view is not None:  # --view: an address that cannot be served is refused before anything starts
-        from services.view.server import ViewError, check_http
-
-        try:
-            check_http(args.view, "--view")
-        except ViewError as exc:
-            raise CLIError(str(exc)) from None
+    check_view(args.view)
     k = settings.agents_per_process
     procs = -(-scn.world.robots // k)
     who = f"{scn.world.robots} agent processes" if k == 1 else f"{scn.world.robots} robots in {procs} agent process{'es' if procs > 1 else ''} (up to {k} each)"
