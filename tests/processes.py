@@ -103,3 +103,11 @@ def reap(pids: list[int], timeout: float) -> dict[int, int]:
                 statuses[pid] = os.waitstatus_to_exitcode(status)
         time.sleep(0.005)  # polling for the deadline, not a synchronisation
     return statuses
+
+
+def as_user(uid: int) -> list[str]:
+    """The command prefix that runs what follows as ``uid`` (group ``uid``, no supplementary groups): root's way of
+    being a lab operator, no account needed. It keeps one capability, CAP_DAC_READ_SEARCH (read and traverse any
+    file), as an ambient one: the checkout and its venv may sit in a folder only root can read (a CI clone in a 0700
+    temporary folder), and the user must still load the code under test; what it writes is that uid's, as a user's."""
+    return ["setpriv", f"--reuid={uid}", f"--regid={uid}", "--clear-groups", "--inh-caps=+dac_read_search", "--ambient-caps=+dac_read_search"]

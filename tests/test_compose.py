@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from processes import as_user
 from services.config.scenario import decode_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -142,11 +143,6 @@ def test_agents_per_process_one_container_per_group_of_robots_checked_robot_by_r
 # ---------------------------------------------------------------- --secure: whose files, which modes
 
 
-def as_user_command(uid: int) -> list[str]:
-    """Run what follows as ``uid`` (group ``uid``, no supplementary groups): root's way of being a lab operator."""
-    return ["setpriv", f"--reuid={uid}", f"--regid={uid}", "--clear-groups"]
-
-
 @pytest.fixture(params=["root", "user"])
 def secure_run(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Path, int, str | None]]:
     """``swarm compose --secure --record --robots 3`` run by root or by an unprivileged user: (its output, the uid
@@ -160,7 +156,7 @@ def secure_run(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple
     elif as_root:
         base = Path(tempfile.mkdtemp(prefix="swarm-compose-user-"))
         os.chown(base, USER_UID, USER_UID)
-        head, owner, user = as_user_command(USER_UID), USER_UID, f"{USER_UID}:{USER_UID}"
+        head, owner, user = as_user(USER_UID), USER_UID, f"{USER_UID}:{USER_UID}"
     else:
         head, base, owner, user = [], tmp_path, os.geteuid(), f"{os.geteuid()}:{os.getegid()}"
     out = base / "run"

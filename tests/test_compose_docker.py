@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from processes import as_user
 from services.record.mcap_io import read_records
 from tests.docker_env import IMAGE, ROOT, docker, in_ci
 
@@ -61,7 +62,7 @@ class Project:
         if author is not None and author != os.geteuid():
             self.base = Path(tempfile.mkdtemp(prefix="swarm-compose-user-"))
             os.chown(self.base, author, author)
-            head = ["setpriv", f"--reuid={author}", f"--regid={author}", "--clear-groups"]
+            head = as_user(author)
         self.dir = self.base / "swarm"
         self.name = f"swarmtest{uuid.uuid4().hex[:8]}"
         self.cli = compose_cli()
