@@ -36,6 +36,11 @@ odometry too (no polling at all) measured 13 % fewer lockstep steps per second w
   the readings received since the last step; stale readings stop a robot (stop-and-go, per the controller);
   no odometry for ``odom_timeout`` seconds publishes a zero twist (counted). Late periods are counted.
 
+A controller that fails a robot's step (its code raises, or gives a non-finite twist, or a plugin's twist out of
+range: :mod:`agents.slot`) is a fault, not a crash: counted, reported at most every 5 s, and a zero twist
+answers that step (in lockstep, stamped with the tick, so the simulator does not wait for it); after
+``MAX_FAULTS_IN_A_ROW`` faults in a row of one robot the process exits 1.
+
 Uniqueness: the process refuses to start (:class:`agents.presence.AlreadyRunning`, naming each robot taken)
 while any of its robots already has an agent. Supervision in lockstep: until the simulator's token has been
 seen each robot says once what it waits for; once seen, if it has been gone for ``orphan_timeout`` seconds
@@ -72,6 +77,9 @@ WAITING_NOTE = 2.0  # [s] without a simulator before the agent says what it wait
 INPUT_POLL = 0.0005  # [s] how often the rings are looked at again while a tick waits for its inputs
 GATHER = 0.05  # [s] the longest the ready robots of a tick wait for one of the process's robots whose inputs are late
 SHARED = ("swarm", "clock", "period", "orphan_timeout")  # what the robots of one process must agree on
+# a robot whose controller fails this many steps in a row (raises, or gives an unusable twist) ends the process with
+# status 1: 6.4 s at the paper's 64 ms, long enough for a transient, short enough that a broken plugin is not a swarm
+MAX_FAULTS_IN_A_ROW = 100
 
 
 class _AllRejections(Rejections):
@@ -134,6 +142,7 @@ class AgentRuntime:
         self.odom = np.zeros((len(settings), 3))  # each row's latest odometry pose (a row that does not step keeps its own)
         self.clock_rejections = _AllRejections(self.slots)
         self.orphaned = False
+        self.failed = False  # a robot's controller failed MAX_FAULTS_IN_A_ROW steps in a row
         self.clock_queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.stats = {"batched_steps": 0, "partial_steps": 0}  # process-wide: core calls, and those for some robots only
         self._simulator_seen = False
@@ -187,7 +196,7 @@ class AgentRuntime:
                 self._run_realtime(stop)
             if len(self.slots) > 1:
                 log.info("agent host: %d batched steps, %d of them for some robots only", self.stats["batched_steps"], self.stats["partial_steps"])
-        return 1 if self.orphaned else 0
+        return 1 if self.orphaned or self.failed else 0
 
     def _declare(self, stack: ExitStack, slot: AgentSlot) -> dict[str, zenoh.Subscriber]:
         """A robot's publishers, its ring subscribers, and (on the way out) its zero twist and final status."""
@@ -256,15 +265,33 @@ class AgentRuntime:
             mask = np.zeros(len(self.slots), bool)
             mask[rows] = True
             self.stats["partial_steps"] += 1
-        out = self.core.step(t, self.odom, obs, self.rng, rows=mask)
+        try:
+            out = self.core.step(t, self.odom, obs, self.rng, rows=mask)
+        except Exception as exc:  # the controller's code (a plugin's) failed: no robot waits for an answer that never comes
+            for i in rows:
+                self.slots[i].fault(t, tick, f"an exception ({type(exc).__name__}: {exc})")
+            self._faults_check()
+            return
         self.stats["batched_steps"] += 1
         for i in rows:
             self.slots[i].answer(t, out, tick)
+        self._faults_check()
         if any(want):  # after every twist is out: the simulator waits for the twists, nobody waits for beliefs
-            belief = self.core.belief(t, self.odom)
+            try:
+                belief = self.core.belief(t, self.odom)
+            except Exception as exc:  # the twists are out; a summary the controller cannot give is not published
+                log.warning("no belief published at t %.3f s: the controller's summary raised %s: %s", t, type(exc).__name__, exc)
+                return
             for i, w in zip(rows, want):
                 if w:
                     self.slots[i].publish_belief(t, belief)
+
+    def _faults_check(self) -> None:
+        """A robot whose controller failed MAX_FAULTS_IN_A_ROW steps in a row ends the process (status 1)."""
+        for slot in self.slots:
+            if slot.faults_in_a_row >= MAX_FAULTS_IN_A_ROW and not self.failed:
+                log.error("%s: the controller failed %d steps in a row (%d in all): exiting", slot.robot, slot.faults_in_a_row, slot.stats["controller_faults"])
+                self.failed = True
 
     # ------------------------------------------------------------------ lockstep
 
@@ -297,7 +324,7 @@ class AgentRuntime:
         started = time.monotonic()
         pending: list[deque[ReadyTick]] = [deque() for _ in self.slots]  # ready ticks not yet stepped, per robot
         first_ready: dict[int, float] = {}  # tick -> when its first robot had its inputs
-        while not stop.is_set() and self._supervise(started):
+        while not stop.is_set() and not self.failed and self._supervise(started):
             waiting = any(p for p in pending) or any(slot.inbox.waiting for slot in self.slots)
             try:
                 # sleep until the next tick; while one waits for its inputs, look at the rings again soon
@@ -352,7 +379,7 @@ class AgentRuntime:
         n = len(self.slots)
         odom: list[Odometry | None] = [None] * n
         odom_at = [-np.inf] * n
-        while not stop.is_set():
+        while not stop.is_set() and not self.failed:
             timeout = deadline - time.monotonic()
             if timeout > 0 and stop.wait(timeout):
                 break

@@ -13,8 +13,10 @@ counters and messages out, so every rule is unit-tested by feeding it.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
+from agents.core import plugins
 from agents.core.agent_step import AgentCore, AgentOutput
 from agents.core.belief import BeliefSummary
 from agents.inbox import LockstepInbox
@@ -27,7 +29,13 @@ from schemas.messages import NeighborBelief, Tick, Twist
 log = logging.getLogger("swarm.agent")
 MAX_SEQ_JUMP = 100_000  # a sequence number this far ahead is a restarted or foreign publisher, not lost messages
 COUNTERS = ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow",
-            "answers_repeated", "stale_stops", "stale_restarts", "stopped_steps")  # fmt: skip
+            "answers_repeated", "stale_stops", "stale_restarts", "stopped_steps", "controller_faults")  # fmt: skip
+# A twist beyond these from a plugin's controller or law is a fault, not a command (no robot this system drives comes
+# near: the Khepera III's wheels stop at 0.3 m/s); the built-in laws are not bounded here (a rendezvous law sums over
+# its neighbours, so a large complete graph asks for more, and the actuator's saturation clips it).
+PLUGIN_MAX_U = 10.0  # [m/s]
+PLUGIN_MAX_OMEGA = 100.0  # [rad/s]
+FAULT_NOTE_EVERY = 5.0  # [s] a robot's controller faults are reported at most this often
 
 
 def _discard(data: bytes) -> None:
@@ -53,6 +61,9 @@ class AgentSlot:
         self.cmd = Publication("cmd_vel", _discard)
         self.belief = Publication("belief", _discard)
         self.last_twist: Twist | None = None
+        self.faults_in_a_row = 0
+        self._fault_noted = -float("inf")
+        self.bounded = not plugins.is_builtin(s.agent.controller, s.agent.law)  # plugin code: its twists are bounded
         self._last_seq: dict[str, int] = {}
         self._moving: bool | None = None  # stop-and-go: None until a neighbour estimate first drives the robot
 
@@ -87,11 +98,32 @@ class AgentSlot:
 
     def answer(self, t: float, out: AgentOutput, tick: int | None) -> Twist:
         """This robot's part of a core step's output (its row): counters and its twist (its belief, when
-        :meth:`wants_belief` said so, follows with :meth:`publish_belief` once every twist of the step is out)."""
+        :meth:`wants_belief` said so, follows with :meth:`publish_belief` once every twist of the step is out).
+        A non-finite twist, or one out of range from plugin code, is a fault: a zero twist instead."""
         r = self.row
+        u, omega = float(out.u[r]), float(out.omega[r])
+        if not (math.isfinite(u) and math.isfinite(omega)):
+            return self.fault(t, tick, f"a non-finite twist (u {u!r}, omega {omega!r})")
+        if self.bounded and (abs(u) > PLUGIN_MAX_U or abs(omega) > PLUGIN_MAX_OMEGA):
+            return self.fault(t, tick, f"a twist out of range (u {u:g} m/s, omega {omega:g} rad/s; at most {PLUGIN_MAX_U:g}, {PLUGIN_MAX_OMEGA:g})")
         self.stats["steps"] += 1
+        self.faults_in_a_row = 0
         self._count_stop_and_go(int(out.active[r]) > 0)
-        return self.twist(t, float(out.u[r]), float(out.omega[r]), tick)
+        return self.twist(t, u, omega, tick)
+
+    def fault(self, t: float, tick: int | None, what: str, now: float | None = None) -> Twist:
+        """The controller failed this robot's step (``what``: it raised, or its twist was unusable): counted, reported
+        at most every FAULT_NOTE_EVERY seconds, and a zero twist answers the step."""
+        import time
+
+        self.stats["controller_faults"] += 1
+        self.faults_in_a_row += 1
+        now = time.monotonic() if now is None else now
+        if now - self._fault_noted >= FAULT_NOTE_EVERY:
+            self._fault_noted = now
+            log.warning("%s: the controller (%s, law %s) gave %s: a zero twist (%d faults, %d in a row)", self.robot, self.s.agent.controller,
+                        self.s.agent.law, what, self.stats["controller_faults"], self.faults_in_a_row)  # fmt: skip
+        return self.zero(t, tick)
 
     def twist(self, t: float, u: float, omega: float, tick: int | None) -> Twist:
         twist = self.cmd.send(robot=self.robot, t=t, u=u, omega=omega, tick=tick)
@@ -148,5 +180,5 @@ class AgentSlot:
             f"rejected {self.rejections.by_reason() or 0}, missed periods {st['missed_periods']}, seq gaps {st['seq_gaps']}, "
             f"skipped ticks {st['skipped_ticks']}, dropped inputs {st['dropped_inputs']}, readings without odometry {st['readings_without_odom']}, "
             f"stale stops {st['stale_stops']}, restarts {st['stale_restarts']}, stopped steps {st['stopped_steps']}, "
-            f"stale odometry stops {st['stale_odom_stops']}"
+            f"stale odometry stops {st['stale_odom_stops']}, controller faults {st['controller_faults']}"
         )

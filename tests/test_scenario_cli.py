@@ -17,7 +17,7 @@ from services.config.scenario import PROFILES, ScenarioError, decode_scenario, e
         ("[world]\ndt = -0.1\n", "`$.world.dt`"),
         ("[noise]\nsigma_range = 0\n", "`$.noise.sigma_range`"),
         ("runs = 'many'\n", "`$.runs`"),
-        ("controllers = ['bayesian', 'magic']\n", "`$.controllers[1]`"),
+        ("controllers = ['bayesian', 'magic']\n", "controllers[1]: unknown controller 'magic'"),
         ("[agent]\nmax_obs_age = 'sometimes'\n", "`$.agent.max_obs_age`"),
         ("[world]\ngraph = 'edges'\nedges = [[0, 1], [2, 3]]\n", "not weakly connected"),
         ("[world]\nrobots = 3\ninitial_poses = [[0, 0, 0]]\n", "world.initial_poses"),

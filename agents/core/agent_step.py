@@ -26,15 +26,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from . import plugins
 from .belief import BeliefSummary, Moments, Observations
-from .control_laws import LAWS, Gains, cyclic_pursuit, formation, rendezvous
+from .control_laws import Gains
 from .estimator import Estimator
-from .latest_observation import BasicEstimator, MotionEstimator
-from .particle_belief import DEFAULT_PARTICLES, DEFAULT_RESAMPLE_THRESHOLD, DEFAULT_WALK_SIGMA, ParticleBelief
+from .particle_belief import DEFAULT_PARTICLES, DEFAULT_RESAMPLE_THRESHOLD, DEFAULT_WALK_SIGMA
 from .range_bearing import RangeBearingNoise, check_finite_observation
-from .ukf_belief import UnscentedBelief
 
-CONTROLLERS = ("basic", "motion", "bayesian", "ukf")
+CONTROLLERS = ("basic", "motion", "bayesian", "ukf")  # the built-in estimators (the seeding's stream order); plugins: agents.core.plugins
 DEFAULT_MAX_OBS_AGE = {"basic": 2.0, "motion": None, "bayesian": None, "ukf": None}
 
 
@@ -61,37 +60,22 @@ class AgentConfig:
     pursuit_beta: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, not {self.controller!r}")
-        if self.law not in LAWS:
-            raise ValueError(f"law must be one of {', '.join(LAWS)}, not {self.law!r}")
+        # the built-in names and every installed plugin's (agents.core.plugins): one table for both
+        plugins.check_name(self.controller, "controller")
+        plugins.check_name(self.law, "law")
         if isinstance(self.max_obs_age, str) and self.max_obs_age != "default":
             raise ValueError(f"max_obs_age must be a number of seconds, none or 'default', not {self.max_obs_age!r}")
 
     @property
     def stop_and_go(self) -> float | None:
         if self.max_obs_age == "default":
-            return DEFAULT_MAX_OBS_AGE[self.controller]
+            return DEFAULT_MAX_OBS_AGE.get(self.controller)  # a plugin's default: no stop-and-go unless asked for
         return self.max_obs_age  # type: ignore[return-value]
 
 
 def make_estimator(cfg: AgentConfig) -> Estimator:
-    """The estimator named by ``cfg.controller``, parameterised from the config."""
-    age = cfg.stop_and_go
-    if cfg.controller == "basic":
-        return BasicEstimator(cfg.noise, max_obs_age=age)
-    if cfg.controller == "motion":
-        return MotionEstimator(cfg.noise, max_obs_age=age)
-    if cfg.controller == "bayesian":
-        return ParticleBelief(
-            cfg.noise,
-            n_particles=cfg.particles,
-            walk_sigma=cfg.walk_sigma,
-            resample_threshold=cfg.resample_threshold,
-            resampling=cfg.resampling,
-            max_obs_age=age,
-        )
-    return UnscentedBelief(cfg.noise, walk_sigma=cfg.walk_sigma, max_obs_age=age)
+    """The estimator named by ``cfg.controller`` (built in, or an installed plugin's), parameterised from the config."""
+    return plugins.make_estimator(cfg)
 
 
 def control(cfg: AgentConfig, m: Moments, formation_distance: NDArray | None = None) -> tuple[NDArray, NDArray]:
@@ -99,13 +83,7 @@ def control(cfg: AgentConfig, m: Moments, formation_distance: NDArray | None = N
 
     formation_distance: (A, K) [m], needed by the formation law only.
     """
-    if cfg.law == "rendezvous":
-        return rendezvous(m, cfg.gains)
-    if cfg.law == "formation":
-        if formation_distance is None:
-            raise ValueError("the formation law needs formation_distance (agents, slots) [m]")
-        return formation(m, formation_distance, cfg.gains)
-    return cyclic_pursuit(m, cfg.gains, cfg.pursuit_beta)
+    return plugins.law(cfg.law)(m, plugins.LawContext(cfg.gains, cfg.pursuit_beta, formation_distance, cfg))
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """Where every random stream of a run comes from: ``SeedSequence(seed, spawn_key=...)``.
 
 A run is identified by (seed, block, controller); ``c`` below is the controller's index in
-:data:`agents.core.agent_step.CONTROLLERS` (the functions take the controller's name, so this
-mapping lives here only):
+:data:`agents.core.agent_step.CONTROLLERS`, or for an installed plugin's controller ``PLUGIN_STREAMS - 1 +
+crc32(name) mod 10^6`` (the functions take the controller's name, so this mapping lives here only):
 
 - ``(block, 0)``: initial poses and observation phases (shared by all controllers);
 - ``(block, 1 + c, 0)``: the world's sensing noise and drops;
@@ -29,10 +29,18 @@ def generator(seed: int, *key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=tuple(int(k) for k in key))))
 
 
+PLUGIN_STREAMS = 1_000  # a plugin's stream number starts here: past the built-ins' 1..4, far from SENSING_KEY
+
+
 def _stream(controller: str) -> int:
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
-    return 1 + CONTROLLERS.index(controller)
+    """The built-in controllers' streams are their order (1..4); a plugin's comes from its name (CRC-32), so it
+    is the same in every process and every run with that seed, whatever else is installed."""
+    if controller in CONTROLLERS:
+        return 1 + CONTROLLERS.index(controller)
+    from .plugins import check_name
+
+    check_name(controller, "controller")
+    return PLUGIN_STREAMS + zlib.crc32(controller.encode()) % 1_000_000
 
 
 SENSING_KEY = 2**31  # a block number no experiment reaches

@@ -45,6 +45,7 @@ COMMANDS = (
     "experiment",
     "sweep",
     "check_condition",
+    "controllers",
     "status",
     "view",
     "compose",

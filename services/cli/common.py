@@ -13,7 +13,6 @@ from typing import TypeVar
 import msgspec
 import numpy as np
 
-from agents.core.agent_step import CONTROLLERS
 from agents.core.particle_belief import DEFAULT_PARTICLES, DEFAULT_WALK_SIGMA
 from services.config.scenario import PROFILES, Scenario, load_scenario, revalidate
 
@@ -27,10 +26,13 @@ class CLIError(Exception):
 
 def controllers(text: str) -> list[str]:
     """An argparse type: a comma-separated list of controllers, every one known."""
+    from agents.core import plugins
+
     names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in CONTROLLERS]
+    installed = plugins.estimators()
+    bad = [c for c in names if c not in installed]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown controller(s) {bad or text!r}; choose from {','.join(CONTROLLERS)}")
+        raise argparse.ArgumentTypeError(f"unknown controller(s) {bad or text!r}; choose from {','.join(installed)} (swarm controllers lists them)")
     return names
 
 

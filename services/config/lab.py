@@ -19,10 +19,10 @@ from typing import Annotated, Any, Literal
 
 import msgspec
 
-from agents.core.agent_step import CONTROLLERS
 from agents.core.kinematics import DEFAULT_DT
 from schemas.keys import check_name
-from services.config.scenario import MAX_STEPS, AgentSection, NoiseSection, Scenario, ScenarioError, WorldSection, encode_toml
+from agents.core import plugins
+from services.config.scenario import MAX_STEPS, AgentSection, Controller, NoiseSection, Scenario, ScenarioError, WorldSection, encode_toml
 from services.config.settings import SettingsError, convert, default
 from services.real.fakes.lab import FakeLabSettings, FakeOptions
 from services.real.gateways.khepera import GatewaySettings, KheperaOptions
@@ -34,7 +34,6 @@ from services.sim.sensing import SenseOptions
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Probability = Annotated[float, msgspec.Meta(ge=0, lt=1)]
-Controller = Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
 # a simulated run needs a whole day before its trajectory gets large; a lab without a duration ends on Ctrl-C
 UNTIL_STOPPED = 86_400.0
 
@@ -254,6 +253,11 @@ def _check(lab: Lab, origin: str) -> Lab:
             raise fail("fake.hide", f"{name!r} is not a real robot of the lab: the camera sees only those")
     if lab.duration is not None and lab.duration / lab.dt > MAX_STEPS:
         raise fail("duration", f"{lab.duration:g} s is more than {MAX_STEPS} steps of {lab.dt:g} s")
+    for key, name, kind in (("controller", lab.controller, "controller"), ("agent.law", lab.agent.law, "law")):
+        try:
+            plugins.check_name(name, kind)
+        except plugins.UnknownName as exc:
+            raise fail(key, str(exc)) from None
     try:
         lab.agent_scenario().world_config()
         sim = lab.sim_scenario()

@@ -14,8 +14,9 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from agents.core.agent_step import CONTROLLERS, AgentConfig
-from agents.core.control_laws import LAWS, Gains, square_offsets
+from agents.core import plugins
+from agents.core.agent_step import AgentConfig
+from agents.core.control_laws import Gains, square_offsets
 from agents.core.graphs import GRAPH_KINDS, GraphError, make_graph
 from agents.core.kinematics import DEFAULT_DT, KHEPERA3_AXLE, KHEPERA3_MAX_WHEEL_SPEED, Saturation
 from agents.core.particle_belief import DEFAULT_PARTICLES, DEFAULT_RESAMPLE_THRESHOLD, DEFAULT_WALK_SIGMA
@@ -32,8 +33,9 @@ Probability = Annotated[float, msgspec.Meta(ge=0, lt=1)]
 # A scenario file's words for the actuator limits, and the core's saturation mode each one means.
 SATURATIONS = {"khepera3": "wheels", "forward": "forward", "none": "none"}
 # The enumerations a file may use are the core's own tables: one list of names, in the core.
-Controller = Literal[CONTROLLERS]  # type: ignore[valid-type]
-Law = Literal[LAWS]  # type: ignore[valid-type]
+# a controller or law is any installed one (the built-ins, or a plugin's: agents.core.plugins), checked by check_scenario
+Controller = Annotated[str, msgspec.Meta(min_length=1, max_length=128, description="an installed controller: basic, motion, bayesian, ukf, or a plugin's")]
+Law = Annotated[str, msgspec.Meta(min_length=1, max_length=128, description="an installed law: rendezvous, formation, pursuit, or a plugin's")]
 GraphKind = Literal[GRAPH_KINDS]  # type: ignore[valid-type]
 Resampling = Literal[tuple(SCHEMES)]  # type: ignore[valid-type]
 SaturationName = Literal[tuple(SATURATIONS)]  # type: ignore[valid-type]
@@ -291,7 +293,13 @@ def revalidate(scn: Scenario, origin: str = "scenario") -> Scenario:
 
 
 def check_scenario(scn: Scenario, origin: str = "scenario") -> Scenario:
-    """What a scenario's field types cannot say: its length in steps, its graph, poses and noise (ScenarioError naming the key)."""
+    """What a scenario's field types cannot say: its controllers and law are installed ones, its length in steps,
+    its graph, poses and noise (ScenarioError naming the key)."""
+    for key, name, kind in [*((f"controllers[{i}]", c, "controller") for i, c in enumerate(scn.controllers)), ("agent.law", scn.agent.law, "law")]:
+        try:
+            plugins.check_name(name, kind)
+        except plugins.UnknownName as exc:
+            raise ScenarioError(f"{origin}: {key}: {exc}") from None
     if scn.steps > MAX_STEPS:
         days = MAX_STEPS * scn.world.dt / 86400
         raise ScenarioError(

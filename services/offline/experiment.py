@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.core.agent_step import CONTROLLERS, AgentCore
+from agents.core import plugins
+from agents.core.agent_step import AgentCore
 from agents.core.belief import Observations
 from agents.core.seeding import agent_generator, batch_agent_generator, world_generators
 from agents.core.world import CONVERGED_RMSE, World, pairwise_rmse, time_below
@@ -103,8 +104,7 @@ def block_tasks(scn: Scenario, controllers: list[str], block_runs: int = DEFAULT
 def check_experiment(scn: Scenario, controllers: list[str], block_runs: int) -> None:
     """ValueError for what would fail only once the workers run (or not fit in memory)."""
     for c in controllers:
-        if c not in CONTROLLERS:
-            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
+        plugins.check_name(c, "controller")  # UnknownName is a ValueError
     if block_runs < 1:
         raise ValueError(f"block_runs must be >= 1, got {block_runs}")
     scn.world_config()  # fail before starting workers
