@@ -9,7 +9,7 @@ CARGO ?= $(shell command -v cargo 2>/dev/null || echo $(HOME)/.cargo/bin/cargo)
 MCAP_CHECK_DIR := $(CACHE)/mcap-check
 MCAP_CHECK := $(MCAP_CHECK_DIR)/release/swarm-mcap-check
 
-.PHONY: sim test test-fast experiment bench clean mcap-check chromium
+.PHONY: sim test test-fast experiment bench clean mcap-check chromium docs
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,12 @@ test: $(STAMP) mcap-check zenohd chromium
 FAST := not slow and not docker and not browser and not realtime
 test-fast: $(STAMP) mcap-check zenohd
 	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q -m "$(FAST)"
+
+# the docs site into site/ (not tracked): the generated pages are rewritten first (docs/gen.py), then built
+# --strict (a broken link or a page outside the nav is an error); open site/index.html
+docs: $(STAMP)
+	$(BIN)/python docs/gen.py
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 experiment: $(STAMP)
 	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories
@@ -77,13 +83,17 @@ ZENOHD := $(ZENOHD_ROOT)/bin/zenohd
 base-image:
 	@case "$(BASE_IMAGE)" in bayesian-rendezvous/base:*) deploy/base-image.sh "$(BASE_IMAGE)";; esac
 
+# EXTRA_PACKAGES: plugin package folders to put in the image (make image EXTRA_PACKAGES=examples/swarm-example-plugins)
+EXTRA_PACKAGES ?=
 wheelhouse: | $(BIN)/python
-	PYTHON=$(BIN)/python deploy/wheelhouse.sh $(IMAGE_CONTEXT)
+	PYTHON=$(BIN)/python EXTRA_PACKAGES="$(EXTRA_PACKAGES)" deploy/wheelhouse.sh $(IMAGE_CONTEXT)
 
 # The build stages are tagged too ($(IMAGE)-build:runtime and :project; deps is their parent), so
 # that pruning the images a rebuild replaced (untagged now, ours by their labels) keeps the layer
 # cache: rebuilds do not fill the disk.
-IMAGE_BUILD = docker build --force-rm -f deploy/Dockerfile --build-arg BASE=$(BASE_IMAGE)
+# the plugins' distribution names, read from their pyproject.toml (the build argument the Dockerfile installs them by)
+EXTRA_DISTS = $(foreach p,$(EXTRA_PACKAGES),$(shell sed -n 's/^name *= *"\(.*\)"/\1/p' $(p)/pyproject.toml))
+IMAGE_BUILD = docker build --force-rm -f deploy/Dockerfile --build-arg BASE=$(BASE_IMAGE) --build-arg EXTRA_PACKAGES="$(EXTRA_DISTS)"
 image: base-image wheelhouse
 	@start=$$(date +%s); \
 	$(IMAGE_BUILD) --target runtime -t $(IMAGE)-build:runtime $(IMAGE_CONTEXT) && \

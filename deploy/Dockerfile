@@ -28,18 +28,22 @@ FROM deps AS runtime
 RUN /opt/swarm/bin/pip uninstall --quiet --yes pip setuptools \
  && rm -f /opt/swarm/bin/activate* /opt/swarm/bin/Activate.ps1
 
-# the project into the same venv; its files (as its RECORD lists them: packages, compiled
-# bytecode, metadata, the `swarm` script) are gathered under /out, so that a change of the project
-# makes a small layer of its own in the image
+# the project into the same venv, and the plugin packages EXTRA_PACKAGES names (distribution names, from
+# the context's extra/ wheels: deploy/wheelhouse.sh with EXTRA_PACKAGES; e.g. swarm-example-plugins); their
+# files (as their RECORDs list them: packages, compiled bytecode, metadata, entry points, the `swarm`
+# script) are gathered under /out, so that a change of the project makes a small layer of its own
 FROM deps AS project
+ARG EXTRA_PACKAGES=""
 COPY project/ /tmp/project/
+COPY extra/ /tmp/extra/
 RUN /opt/swarm/bin/pip install --quiet --no-index --no-deps /tmp/project/*.whl \
+ && if [ -n "$EXTRA_PACKAGES" ]; then /opt/swarm/bin/pip install --quiet --no-index --find-links /tmp/extra --find-links /tmp/wheels $EXTRA_PACKAGES; fi \
  && /opt/swarm/bin/pip check \
  && /opt/swarm/bin/swarm --version \
- && /opt/swarm/bin/python -c "import importlib.metadata as md, os, shutil; \
+ && /opt/swarm/bin/python -c "import importlib.metadata as md, os, shutil, sys; \
 [(os.makedirs(os.path.dirname('/out' + p), exist_ok=True), shutil.copy2(p, '/out' + p)) \
- for p in (os.path.normpath(md.distribution('bayesian-rendezvous-swarm').locate_file(f)) \
-           for f in md.distribution('bayesian-rendezvous-swarm').files) if os.path.isfile(p)]" \
+ for d in ['bayesian-rendezvous-swarm', *sys.argv[1:]] \
+ for p in (os.path.normpath(md.distribution(d).locate_file(f)) for f in md.distribution(d).files) if os.path.isfile(p)]" $EXTRA_PACKAGES \
  && test -x /out/opt/swarm/bin/swarm
 
 FROM ${BASE}

@@ -8,6 +8,9 @@
 #   OUT/project/  the project's own wheel, built fresh from the work tree every time, reproducibly
 #                 (the same tree gives the same bytes, so Docker's layer cache holds). Apart from the
 #                 dependencies, so that a change of the project reinstalls only its own wheel.
+#   OUT/extra/    with EXTRA_PACKAGES (paths of plugin packages, e.g. examples/swarm-example-plugins,
+#                 separated by spaces): their wheels, and their own dependencies' beyond the project's;
+#                 the Dockerfile's EXTRA_PACKAGES build argument names the ones to install (empty: none).
 # The image build then needs no registry.
 #
 #   deploy/wheelhouse.sh OUT
@@ -100,4 +103,15 @@ cp -l "$deps"/run/*.whl "$OUT/wheels"/ 2>/dev/null || cp "$deps"/run/*.whl "$OUT
 # zip entries dated by the last commit, not by the clock
 export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$(git -C "$ROOT" log -1 --format=%ct 2>/dev/null || echo 315532800)}
 "${pip[@]}" wheel --quiet --no-deps --no-index --find-links "$deps/build" --wheel-dir "$OUT/project" "$src"
-say "$OUT: project/$(cd "$OUT/project" && ls *.whl), wheels/ $(ls "$OUT"/wheels/*.whl | wc -l) dependency wheels, $(du -shL "$OUT" | cut -f1) ($((SECONDS - start)) s)"
+# plugin packages (a lab's own controllers): wheels for the image to install beside the project
+rm -rf "$OUT/extra"
+mkdir -p "$OUT/extra"
+for pkg in ${EXTRA_PACKAGES:-}; do
+    [ -d "$pkg" ] || die "EXTRA_PACKAGES: $pkg is not a package folder"
+    "${pip[@]}" wheel --quiet --find-links "$deps/run" --find-links "$deps/build" --wheel-dir "$OUT/extra" "$pkg"
+done
+for w in "$OUT"/extra/*.whl; do   # what the project's wheels already hold is not installed twice
+    [ -e "$w" ] || continue
+    if [ -e "$OUT/wheels/$(basename "$w")" ]; then rm -f "$w"; fi
+done
+say "$OUT: project/$(cd "$OUT/project" && ls *.whl), wheels/ $(ls "$OUT"/wheels/*.whl | wc -l) dependency wheels, extra/ $(ls "$OUT"/extra | wc -l) plugin wheels, $(du -shL "$OUT" | cut -f1) ($((SECONDS - start)) s)"

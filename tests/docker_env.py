@@ -50,12 +50,12 @@ def engine_or_skip() -> None:
         pytest.skip(reason)
 
 
-def make_image(target: str, image: str) -> dict[str, object]:
-    """``make TARGET`` (the image's build), then ``docker image inspect IMAGE``: its build time, output and inspection."""
+def make_image(target: str, image: str, *make_vars: str) -> dict[str, object]:
+    """``make TARGET [VAR=VALUE ...]`` (the image's build), then ``docker image inspect IMAGE``: its build time, output and inspection."""
     engine_or_skip()
     start = time.monotonic()
     try:
-        build = subprocess.run(["make", "--no-print-directory", "-C", str(ROOT), target], capture_output=True, text=True,
+        build = subprocess.run(["make", "--no-print-directory", "-C", str(ROOT), target, *make_vars], capture_output=True, text=True,
                                timeout=BUILD_TIMEOUT, stdin=subprocess.DEVNULL)  # fmt: skip
     except subprocess.TimeoutExpired as e:
         pytest.fail(f"make {target} took more than {BUILD_TIMEOUT:.0f} s:\n{(e.stdout or b'')[-4000:]!r}", pytrace=False)

@@ -176,6 +176,23 @@ def test_a_plugin_in_swarm_experiment_is_reproducible_from_the_seed_and_refilter
 
 
 @pytest.mark.slow
+def test_a_sweep_over_a_plugin_law_gives_swarm_experiments_numbers_in_its_cells(installed: dict[str, str], tmp_path: Path) -> None:
+    """`swarm sweep --grid agent.law=rendezvous,example:centroid` on Dask workers (which find the plugins as the
+    command does): each cell's rmse.csv is `swarm experiment`'s for that law, byte for byte."""
+    scn = scenario(tmp_path, duration=10.0)
+    common = ["--controller", "example:last-k,bayesian", "--runs", "4", "--quiet"]
+    p = subprocess.run([*SWARM, "sweep", "--scenario", str(scn), "--grid", "agent.law=rendezvous,example:centroid", *common,
+                        "--workers", "1", "--out", str(tmp_path / "sweep")], capture_output=True, text=True, env=installed, timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stdout + p.stderr
+    for cell, law in (("0000", "rendezvous"), ("0001", "example:centroid")):
+        out = tmp_path / f"exp-{cell}"
+        p = subprocess.run([*SWARM, "experiment", "--scenario", str(scenario(tmp_path, law, duration=10.0)), *common, "--out", str(out)],
+                           capture_output=True, text=True, env=installed, timeout=600)  # fmt: skip
+        assert p.returncode == 0, p.stdout + p.stderr
+        assert (tmp_path / "sweep" / "cells" / cell / "rmse.csv").read_bytes() == (out / "rmse.csv").read_bytes(), law
+
+
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_a_lab_dry_run_with_the_plugin(installed: dict[str, str], tmp_path: Path) -> None:
     from labs import example_lab, write_lab
@@ -259,3 +276,26 @@ def test_an_unknown_controller_or_law_is_refused_with_what_is_installed(tmp_path
     assert main(["experiment", "--scenario", str(scenario(tmp_path, "mylab:coverage"))]) == 2
     err = capsys.readouterr().err
     assert "agent.law: unknown law 'mylab:coverage'; installed: rendezvous, formation, pursuit" in err, err
+
+
+@pytest.mark.docker
+def test_the_image_takes_plugin_packages_at_build_time() -> None:
+    """`make image EXTRA_PACKAGES=examples/swarm-example-plugins` (the Dockerfile's EXTRA_PACKAGES build argument):
+    the plugins are in the image and found by their entry points there, so a compose swarm can run them."""
+    import uuid
+
+    from tests.docker_env import docker, make_image
+
+    image = "bayesian-rendezvous/swarm-plugins"
+    built = make_image("image", f"{image}:latest", f"IMAGE={image}", "EXTRA_PACKAGES=examples/swarm-example-plugins")
+    assert "extra/ 1 plugin wheels" in built["output"], built["output"]
+    name = f"swarm-plugins-{uuid.uuid4().hex[:8]}"
+    try:
+        p = docker("run", "--rm", "--name", name, "--network", "none", f"{image}:latest", "controllers", timeout=120)
+    finally:
+        docker("rm", "--force", name)
+    print(p.stdout)
+    assert p.returncode == 0, p.stderr
+    rows = {line.split()[1]: line for line in p.stdout.splitlines()}
+    assert "swarm-example-plugins 0.1.0" in rows["example:last-k"] and "per-robot" in rows["example:last-k"]
+    assert "batched" in rows["example:centroid"]

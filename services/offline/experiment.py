@@ -277,13 +277,14 @@ def run_single(scn: Scenario, controller: str, block: int = 0, steps: int | None
 
 def format_summary(rows: list[dict[str, object]]) -> str:
     """The summary table printed at the end of ``swarm experiment``."""
-    head = f"{'controller':10s} {'10 s':>7s} {'20 s':>7s} {'30 s':>7s} {'60 s':>7s}   {'t(mean<0.2m)':>12s} {'runs<0.2m@end':>13s}"
+    w = max([10, *(len(str(r["controller"])) for r in rows)])  # a plugin's name may be longer than the built-ins'
+    head = f"{'controller':{w}s} {'10 s':>7s} {'20 s':>7s} {'30 s':>7s} {'60 s':>7s}   {'t(mean<0.2m)':>12s} {'runs<0.2m@end':>13s}"
     lines = ["mean RMSE [m]", head]
     for r in rows:
         t = r["t_mean_below_0.2m"]
         t_txt = "never" if not np.isfinite(t) else f"{t:.1f} s"  # type: ignore[arg-type]
         lines.append(
-            f"{r['controller']!s:10s} {r['rmse_10s']:7.3f} {r['rmse_20s']:7.3f} {r['rmse_30s']:7.3f} {r['rmse_60s']:7.3f}"
+            f"{r['controller']!s:{w}s} {r['rmse_10s']:7.3f} {r['rmse_20s']:7.3f} {r['rmse_30s']:7.3f} {r['rmse_60s']:7.3f}"
             f"   {t_txt:>12s} {100 * r['frac_below_0.2m_at_end']:12.1f}%"  # type: ignore[operator]
         )
     return "\n".join(lines)

@@ -12,6 +12,16 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 COLORS = {"bayesian": "tab:blue", "basic": "tab:red", "motion": "tab:green", "ukf": "tab:purple"}
+OTHER_COLORS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")  # plugins' controllers, in order
+
+
+def controller_style(names: list[str]) -> dict[str, tuple[str, str]]:
+    """(colour, legend name) per controller: the built-ins' own colours and capitalised names; a plugin's (any other
+    name) the next colour none of them uses, and its name as installed."""
+    out, others = {}, iter(OTHER_COLORS * (1 + len(names) // len(OTHER_COLORS)))
+    for c in names:
+        out[c] = (COLORS[c], c.capitalize()) if c in COLORS else (next(others), c)
+    return out
 
 
 def plot_rmse(times: NDArray, rmse: dict[str, NDArray], path: Path, title: str = "", errorbar_every: float = 2.0) -> None:
@@ -19,10 +29,11 @@ def plot_rmse(times: NDArray, rmse: dict[str, NDArray], path: Path, title: str =
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     dt = float(times[1] - times[0]) if len(times) > 1 else 1.0
     every = max(1, int(round(errorbar_every / dt)))
+    style = controller_style(list(rmse))
     for i, (c, r) in enumerate(rmse.items()):
         mean, std = r.mean(axis=0), r.std(axis=0)
-        color = COLORS.get(c)
-        ax.plot(times, mean, label=f"{c.capitalize()} ({r.shape[0]} runs)", color=color, lw=1.6)
+        color, name = style[c]
+        ax.plot(times, mean, label=f"{name} ({r.shape[0]} runs)", color=color, lw=1.6)
         sl = slice((i * every) // max(len(rmse), 1), None, every)  # stagger the bars so they do not overlap
         ax.errorbar(times[sl], mean[sl], yerr=std[sl], fmt="none", ecolor=color, elinewidth=0.8, capsize=2, alpha=0.7)
     ax.set_xlabel("time [s]")
