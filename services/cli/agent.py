@@ -31,7 +31,7 @@ def robot_names(text: str) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from agents.settings import AgentSettings as A
+    from agents.settings import CLOCKS, AgentSettings as A
     from services.config.settings import default
     from services.config.zenoh_config import add_zenoh_arguments
 
@@ -40,9 +40,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "repeat it to host several robots' agents in this process")  # fmt: skip
     who.add_argument("--robots", type=robot_names, metavar="R0,R1,...", help="host these robots' agents in this process")
     add_swarm_argument(p)
-    p.add_argument("--controller", type=one_controller, help=f"estimator, one of {', '.join(CONTROLLERS)} (default: the scenario's first, or bayesian)")
+    p.add_argument("--controller", type=one_controller,
+                   help=f"estimator: a built-in name ({', '.join(CONTROLLERS)}) or an installed plugin's (see swarm controllers) "
+                   "(default: the scenario's first, or bayesian)")  # fmt: skip
     p.add_argument("--scenario", metavar="FILE.toml", help="noise model, agent parameters and, for robots r0..rN-1, the graph")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime", help="react in real time or answer the simulator's ticks")
+    p.add_argument("--clock", choices=CLOCKS, default=default(A, "clock"),
+                   help=f"realtime: a control step every --period of wall time; lockstep: answer the simulator's ticks {help_default(A, 'clock')}")  # fmt: skip
     p.add_argument("--period", type=positive_float, default=default(A, "period"), help=f"real-time control period [s] {help_default(A, 'period')}")
     p.add_argument("--belief-every", type=nonneg_int, default=default(A, "belief_every"),
                    help=f"publish the belief every N steps, 0 = never {help_default(A, 'belief_every')}")  # fmt: skip
