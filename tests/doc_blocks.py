@@ -1,14 +1,17 @@
 """The runnable command blocks of the docs: parse them, run them, compare what they print.
 
-A fenced ``console`` block directly under the line ``<!-- runnable -->`` is run by ``tests/test_docs.py``:
+A fenced ``console`` block directly under the line ``<!-- runnable -->`` is run by ``tests/test_docs.py``; every
+other ``console`` block says why it is not, on the line above it: ``<!-- not runnable: it needs a SwisTrack -->``.
+A runnable block:
 
 - a line ``$ COMMAND`` is run with bash, in one temporary folder per page (the page's blocks in order, so a
   block may use a file an earlier one wrote), with this venv's ``swarm`` first on ``PATH``;
 - it must exit 0, or N when the line ends with the comment ``# exit N`` (bash ignores the comment);
 - the lines below it, up to the next ``$`` line, are what it prints (stdout and stderr together): each must
   match one printed line, in order, where a number in the docs stands for any number (runs differ in
-  their figures, not in what they say); a line ``...`` stands for lines left out of the page, and so do
-  lines the command prints between two shown ones.
+  their figures, not in what they say); ``...`` within a line stands for any text (a time stamp, a path), a
+  line ``...`` for lines left out of the page, and so do lines the command prints between two shown ones.
+- every process a page's commands leave running (``&``) is ended with the page (its process group is killed).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 MARK = "<!-- runnable -->"
+NOT_RUNNABLE = re.compile(r"<!-- not runnable: .+ -->")  # what it needs that a test here does not have
 NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
 EXIT = re.compile(r"#\s*exit\s+(\d+)\s*$")
 
@@ -31,6 +35,13 @@ class Command:
     def exit_status(self) -> int:
         m = EXIT.search(self.line)
         return int(m.group(1)) if m else 0
+
+
+def unmarked_console_blocks(page: Path) -> list[int]:
+    """Line numbers (from 1) of the page's ```console blocks marked neither runnable nor not runnable (with why)."""
+    lines = page.read_text().splitlines()
+    return [i + 1 for i, ln in enumerate(lines) if ln.strip() == "```console"
+            and not (i and (lines[i - 1].strip() == MARK or NOT_RUNNABLE.fullmatch(lines[i - 1].strip())))]  # fmt: skip
 
 
 def runnable_commands(page: Path) -> list[Command]:
@@ -58,8 +69,10 @@ def runnable_commands(page: Path) -> list[Command]:
 
 
 def _pattern(shown: str) -> re.Pattern[str]:
-    parts = NUMBER.split(shown.strip())
-    return re.compile(r"\s*" + NUMBER.pattern.join(re.escape(p) for p in parts) + r"\s*$")
+    def words(text: str) -> str:
+        return NUMBER.pattern.join(re.escape(p) for p in NUMBER.split(text))
+
+    return re.compile(r"\s*" + ".*".join(words(piece.strip()) for piece in shown.strip().split("...")) + r"\s*$")
 
 
 def mismatch(expected: list[str], printed: str) -> str | None:

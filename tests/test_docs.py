@@ -4,16 +4,19 @@ and prints what the page says (tests/doc_blocks.py), and the README stays a shor
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import signal
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from doc_blocks import MARK, Command, mismatch, runnable_commands
+from doc_blocks import MARK, Command, mismatch, runnable_commands, unmarked_console_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -51,6 +54,12 @@ def test_the_doc_block_rules_reject_what_they_should() -> None:
     assert mismatch(["RMSE 1.701 -> 0.050 m", "simulated 60.0 s in 3.7 s wall"], printed) == "simulated 60.0 s in 3.7 s wall"
     assert mismatch(["RMSE 1.7 -> 0.05 km"], printed) == "RMSE 1.7 -> 0.05 km"
     assert Command("swarm lab --fake x.toml  # exit 3").exit_status == 3
+    assert mismatch(["... wrote out/sim/rmse.csv"], printed) is None and mismatch(["... wrote out/sim/x.csv"], printed) is not None
+
+
+def test_every_console_block_is_run_or_says_why_not() -> None:
+    unmarked = {p.relative_to(DOCS).as_posix(): lines for p in PAGES if (lines := unmarked_console_blocks(p))}
+    assert not unmarked, f"console blocks neither <!-- runnable --> nor <!-- not runnable: why -->: {unmarked}"
 
 
 def _page_commands(page: Path) -> list[Command]:
@@ -64,12 +73,22 @@ def _page_commands(page: Path) -> list[Command]:
 def test_a_pages_runnable_commands_run_and_print_what_it_says(page: Path, tmp_path: Path) -> None:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}", COLUMNS="100",
                MPLBACKEND="Agg", SWARM_DOCS_ROOT=str(ROOT))
-    for cmd in _page_commands(page):
-        p = subprocess.run(["bash", "-c", cmd.line], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-        printed = p.stdout + p.stderr
-        assert p.returncode == cmd.exit_status, f"{page.name}: $ {cmd.line}\nexit {p.returncode}\n{printed[-3000:]}"
-        bad = mismatch(cmd.expected, printed)
-        assert bad is None, f"{page.name}: $ {cmd.line}\nthe page shows {bad!r}; it printed:\n{printed[-3000:]}"
+    groups: list[int] = []  # each command's process group: what it left running (`&`) is ended with the page
+    try:
+        for cmd in _page_commands(page):
+            p = subprocess.Popen(["bash", "-c", cmd.line], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                 text=True, start_new_session=True)  # fmt: skip
+            groups.append(p.pid)
+            printed, _ = p.communicate(timeout=600)
+            assert p.returncode == cmd.exit_status, f"{page.name}: $ {cmd.line}\nexit {p.returncode}\n{printed[-3000:]}"
+            bad = mismatch(cmd.expected, printed)
+            assert bad is None, f"{page.name}: $ {cmd.line}\nthe page shows {bad!r}; it printed:\n{printed[-3000:]}"
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            for pgid in groups:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(pgid, sig)
+            time.sleep(0.5) if sig == signal.SIGTERM and groups else None
 
 
 def test_the_readme_is_a_short_front_page_whose_links_resolve() -> None:

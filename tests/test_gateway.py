@@ -22,7 +22,7 @@ from services.config.settings import convert
 from services.config.zenoh_config import ZenohOptions, make_config
 from services.real.drive import DriveModel, DriveSettings
 from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
-from services.real.gateways.khepera import Gateway, GatewaySettings
+from services.real.gateways.khepera import Gateway, GatewaySettings, stop_wheels
 from services.real.protocols.khepera import UNITS_PER_MMS, twist_to_wheels
 from waiting import running, wait_for
 
@@ -253,6 +253,42 @@ def test_every_stop_signal_leaves_the_wheels_at_zero(rig: Rig, sig: signal.Signa
     assert rc == 0, gw.output()
     wait_for(lambda: rig.fake.speeds == (0, 0), 2.0, f"zero speeds after {sig.name}")
     assert rig.fake.speed_log[-1][1:] == (0, 0)
+
+
+@pytest.mark.realtime
+def test_a_killed_gateway_leaves_its_robot_driving_until_stop_wheels_zeroes_it(rig: Rig) -> None:
+    """A gateway SIGKILLed runs no exit: the robot keeps its last speeds (a Khepera III has no deadman of its own;
+    measured with bench/estop.py, 5 of 5 still driving after the lab had ended). stop_wheels, what swarm lab now
+    calls when a gateway dies, connects to the robot's line and sends zero speeds; read from the robot itself."""
+    gw = rig.start("--max-accel", "20")
+    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
+    t_end = time.monotonic() + 10.0
+    while rig.fake.speeds[0] < 0.9 * FULL:
+        assert time.monotonic() < t_end, f"the robot never reached full speed: {rig.fake.speeds}\n{gw.output()}"
+        rig.drive_for(0.1, 0.3)
+    gw.kill()
+    gw.wait(timeout=10)
+    time.sleep(1.0)  # ten times the deadman's look, twice the cmd_timeout: nothing on the robot's side stops it
+    assert rig.fake.speeds[0] >= 0.9 * FULL, f"the robot stopped by itself: {rig.fake.speeds}"
+    s = convert({"robot": "r0", "khepera": f"127.0.0.1:{rig.fake.port}"}, GatewaySettings)
+    t0 = time.monotonic()
+    assert stop_wheels(s, timeout=5.0)
+    print(f"[gateway SIGKILLed] stop_wheels: robot at zero {time.monotonic() - t0:.3f} s after the call")
+    assert rig.fake.speeds == (0, 0) and rig.fake.speed_log[-1][1:] == (0, 0)
+
+
+def test_stop_wheels_says_so_when_the_robot_does_not_acknowledge() -> None:
+    """A robot that never answers D: stop_wheels gives up after its timeout and returns False (the launcher then says
+    the robot is NOT STOPPED), never True for a command nobody confirmed."""
+    with FakeKhepera(FakeKheperaSettings(port=0)) as fake, running(fake.serve):
+        fake.silent.add("D")
+        s = convert({"robot": "r0", "khepera": f"127.0.0.1:{fake.port}"}, GatewaySettings)
+        t0 = time.monotonic()
+        assert stop_wheels(s, timeout=1.0) is False
+        assert 0.9 <= time.monotonic() - t0 < 5.0
+        assert any(ln.startswith("D") for _, _, ln in fake.received)  # it was asked, and did not answer
+    port = free_tcp_port()  # nobody listening at all
+    assert stop_wheels(convert({"robot": "r0", "khepera": f"127.0.0.1:{port}"}, GatewaySettings), timeout=1.0) is False
 
 
 @pytest.mark.realtime

@@ -9,6 +9,8 @@ this test's, so what their wheels were last told is read from the robots themsel
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import sys
 import threading
@@ -125,3 +127,28 @@ def test_a_killed_sweep_leaves_no_dask_worker(procs, tmp_path: Path) -> None:  #
     # the LocalCluster is up once its two worker processes run (beside multiprocessing's resource tracker) and blocks are done
     sweep.wait_for_line("run/s", stream="stderr", timeout=120)
     kill_and_check(procs, sweep, ProcessTree(), "swarm sweep --workers 2")
+
+
+def test_a_lab_whose_gateway_is_killed_zeroes_that_robot_itself(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Found with bench/estop.py: a gateway SIGKILLed mid-run (a crash, the OOM killer) runs no exit, and its Khepera
+    kept its last wheel speeds, after `swarm lab` had ended too (5 of 5). Now the launcher, seeing the gateway gone,
+    sends that robot zero speeds on its serial line itself and says so; the robot's own log has the last word."""
+    poses = {"r0": (-1.0, -0.8, 0.5), "r1": (1.0, -0.9, 2.0)}
+    with fake_robots(["r0", "r1"], poses) as fake:
+        ends = fake.endpoints()
+        path = lab_file(tmp_path, int(ends["swistrack"].rsplit(":", 1)[1]), int(ends["r0"].rsplit(":", 1)[1]))
+        lab = procs.start([*SWARM, "lab", str(path), "--out", str(tmp_path / "out"), "--quiet", "--log-level", "info"])
+        lab.wait_for_line("every robot seen", stream="stderr", timeout=UP_WITHIN)
+        r0 = fake.kheperas["r0"]
+        wait_for(lambda: r0.speeds != (0, 0), 30.0, "r0 driven by its agent")
+        gateway = [p for p in children_of(lab.pid) if "gateway-r0.toml" in cmdline(p)]
+        assert len(gateway) == 1, [cmdline(p) for p in children_of(lab.pid)]
+        os.kill(gateway[0], signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert lab.wait(timeout=60) == 1, lab.output()
+        out = lab.output()
+        print(out[-800:])
+        assert "wheels zeroed by swarm lab after their gateway died: r0" in out and "run INCOMPLETE" in out
+        zeros = [t for t, left, right in r0.speed_log if t > t_kill and (left, right) == (0, 0)]
+        assert zeros and r0.speeds == (0, 0) and r0.speed_log[-1][1:] == (0, 0), r0.speed_log[-5:]
+        print(f"[gateway-r0 SIGKILLed] r0 at zero {zeros[0] - t_kill:.3f} s after the kill")

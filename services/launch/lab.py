@@ -37,7 +37,7 @@ from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from agents.settings import AgentSettings
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
-from services.config.lab import Lab, LabError, encode_lab, parse_endpoint
+from services.config.lab import Lab, LabError, RobotEntry, encode_lab, parse_endpoint
 from services.config.scenario import encode_scenario
 from services.config.settings import default, to_toml
 from services.launch.context import ChildProcesses, RunContext, check_run, cli, manifest
@@ -75,6 +75,8 @@ class LabResult:
     recording: str | None = None
     recording_failed: bool = False
     rejected_poses: int = 0
+    wheels_zeroed: list[str] = field(default_factory=list)  # robots whose gateway died: the launcher sent zero speeds itself
+    not_stopped: list[str] = field(default_factory=list)  # ... and those whose serial line did not acknowledge them
 
     @property
     def rmse(self) -> np.ndarray:
@@ -88,6 +90,11 @@ class LabResult:
             out.append("exited during the run: " + "; ".join(self.failed))
         if self.recording_failed:
             out.append("the recording failed")
+        if self.wheels_zeroed:
+            out.append(f"wheels zeroed by swarm lab after their gateway died: {', '.join(self.wheels_zeroed)}")
+        if self.not_stopped:
+            out.append(f"NOT STOPPED (their gateway died and their serial line did not acknowledge zero speeds; stop them by hand): "
+                       f"{', '.join(self.not_stopped)}")  # fmt: skip
         return out
 
     @property
@@ -117,6 +124,23 @@ def fake_ports(lab: Lab) -> tuple[str, int, int]:
                 f"{host}:{base + 1}, ... in the file's order ({r.name} is {h}:{port})"
             )
     return host, track_port, base
+
+
+def _stop_wheels(lab: Lab, robot: RobotEntry, rc: int, result: LabResult) -> None:
+    """Robot ``robot``'s gateway ended with status ``rc`` outside an orderly stop: send its robot zero speeds from
+    here (:func:`services.real.gateways.khepera.stop_wheels`, through the drive model), and say which it was."""
+    from services.real.gateways.khepera import stop_wheels
+
+    s = lab.gateway_settings(robot)
+    t0 = time.monotonic()
+    if stop_wheels(s):
+        result.wheels_zeroed.append(robot.name)
+        log.warning("%s: its gateway ended with status %d; swarm lab sent the robot at %s zero speeds itself (acknowledged after %.2f s)",
+                    robot.name, rc, s.khepera, time.monotonic() - t0)  # fmt: skip
+    else:
+        result.not_stopped.append(robot.name)
+        log.error("%s: its gateway ended with status %d and the robot at %s did not acknowledge zero speeds within %.0f s: "
+                  "it may still be driving; STOP IT BY HAND (its power switch)", robot.name, rc, s.khepera, time.monotonic() - t0)  # fmt: skip
 
 
 def commands(s: LabSettings, run: RunContext, agents_file: Path, sim_file: Path | None) -> list[tuple[str, dict[str, list[str]]]]:
@@ -242,6 +266,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                 host, port, _ = fake_ports(lab)
                 _wait_listening(host, port, READY_TIMEOUT, group)
         groups = run.groups
+        gateways = {f"gateway-{r.name}": r for r in lab.real()}
         log.info("lab %s: %d processes started on %s", lab.name, sum(len(g.procs) for g in groups), run.endpoint)
         started = time.monotonic()
         t0: float | None = None
@@ -254,6 +279,8 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                     if label not in result.failed:
                         result.failed.append(label)
                         log.warning("%s %s exited during the run with status %d: see %s", g.what, name, rc, logs / f"{name}.log")
+                        if name in gateways:  # it may not have run its exit (SIGKILL, a crash): its robot drives on
+                            _stop_wheels(lab, gateways[name], rc, result)
             if result.failed:
                 break
             latest = poses.latest()
@@ -274,6 +301,10 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
         result.ran = 0.0 if t0 is None else end - t0
         for g in reversed(groups):  # agents first: their last twists are zero; then gateways stop the wheels
             g.terminate(own_exit=0.0)
+            for name, rc in g.exited():
+                # a gateway that had to be killed, or died in the stopping, may not have sent its last zero
+                if name in gateways and rc != 0 and gateways[name].name not in result.wheels_zeroed + result.not_stopped:
+                    _stop_wheels(lab, gateways[name], rc, result)
         result.recording, result.recording_failed = run.finish_recording()
         result.rejected_poses = poses.rejections.total
         if t0 is not None:

@@ -41,6 +41,7 @@ log = logging.getLogger("swarm.gateway")
 # the gateway's own counters; the link's (reconnects, links_lost) and the drive model's (twists, deadman_stops, ...) join them
 COUNTERS = ("periods", "late_periods", "speed_commands", "odometry", "missing_replies", "late_replies")
 MAX_REPLY_TIMEOUT = 2.0  # [s] a serial line at 115200 baud answers in milliseconds; seconds mean a broken link
+STOP_TIMEOUT = 5.0  # [s] stop_wheels: how long to keep trying a robot whose gateway died
 LATE_NOTE_EVERY = 10.0  # [s] the "replies come late" warning, at most this often
 
 
@@ -74,6 +75,39 @@ class GatewaySettings(KheperaOptions, frozen=True, kw_only=True, forbid_unknown_
     khepera: Endpoint
     swarm: Name = "demo"
     rab: BoardSettings | None = None
+
+
+def wheel_units(s: KheperaOptions, wheels: tuple[float, float]) -> tuple[int, int]:
+    """Wheel speeds (left, right) [m/s] -> the robot's speed units for ``D``, with the wheels' signs."""
+    k = 1000.0 * s.units_per_mms
+    return round(s.left_sign * wheels[0] * k), round(s.right_sign * wheels[1] * k)
+
+
+def stop_wheels(s: GatewaySettings, timeout: float = STOP_TIMEOUT) -> bool:
+    """The last resort for a robot whose gateway died without running its exit (SIGKILL, a crash): connect to
+    its serial line and send zero speeds, taken from the drive model like every wheel command. True once the
+    robot acknowledged them (its ``d`` reply); tried, reconnecting with backoff, for up to ``timeout`` [s].
+    A robot keeps its last speeds while its line is silent, so nothing else would stop it."""
+    stop = threading.Event()
+    timer = threading.Timer(timeout, stop.set)
+    timer.daemon = True
+    acknowledged: list[bool] = []
+
+    def use(conn: Connection) -> None:
+        link = KheperaLink(conn, s.reply_timeout, {k: 0 for k in COUNTERS})
+        zero = wheel_units(s, DriveModel(s, 1.0 / s.odom_rate).stop(time.monotonic()))
+        while not stop.is_set():
+            if link.ask(set_speeds(*zero), "d") is not None:
+                acknowledged.append(True)
+                stop.set()
+
+    host, _, port = s.khepera.rpartition(":")
+    timer.start()
+    try:
+        Link(host, int(port), f"{s.robot}: khepera (stopping its wheels)", stop).run(use)
+    finally:
+        timer.cancel()
+    return bool(acknowledged)
 
 
 class KheperaLink:
@@ -153,8 +187,7 @@ class Gateway:
                 self.drive.twist(twist.u, twist.omega, time.monotonic())
 
     def _units(self, wheels: tuple[float, float]) -> tuple[int, int]:
-        k = 1000.0 * self.s.units_per_mms
-        return round(self.s.left_sign * wheels[0] * k), round(self.s.right_sign * wheels[1] * k)
+        return wheel_units(self.s, wheels)
 
     def counters(self) -> dict[str, int]:
         """Every counter: the gateway's, its link's, its drive model's (twists, deadman stops, limited commands, ...),
