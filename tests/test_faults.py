@@ -382,3 +382,46 @@ def test_sim_with_one_agent_terminated_mid_run_is_incomplete(procs, tmp_path: Pa
     np.testing.assert_array_equal(r1[DROP_AFTER_STEP:], np.broadcast_to(r1[DROP_AFTER_STEP], r1[DROP_AFTER_STEP:].shape))
     assert not np.allclose(r1[:DROP_AFTER_STEP], r1[DROP_AFTER_STEP]), "r1's robot never moved before its agent left"
     assert not np.allclose(res.poses[-1, [0, 2, 3]], res.poses[DROP_AFTER_STEP, [0, 2, 3]]), "the others stopped too"
+
+
+# ---------------------------------------------------------------------------------- an agent alive but useless
+
+USELESS_RUN = 30.0  # [s] simulated: 469 lockstep steps
+
+
+@pytest.mark.slow
+def test_an_agent_alive_but_useless_is_dropped_after_its_missed_ticks(procs, tmp_path: Path, scenario_text: str) -> None:  # type: ignore[no-untyped-def]
+    """Tried as a new user would: r1's agent started by hand without `--clock lockstep` (the agent's default is
+    realtime). Its token is alive, its twists carry no tick, so every lockstep tick waited --tick-timeout (2 s) for
+    it: a 30 s run would have taken about 15 minutes, counted as stale and missing twists but never ended. Now,
+    after --max-missed-ticks ticks in a row without its answer, the simulator drops r1 (its robot stops), says
+    which and why, and the run ends INCOMPLETE."""
+    scn = write_scenario(tmp_path, scenario_text, robots=3)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    swarm = f"faults-useless-{os.getpid()}"
+    tree = ProcessTree()
+    router = start_router(procs, endpoint)
+    common = ["--scenario", str(scn), "--controller", "bayesian", "--swarm", swarm, "--connect", endpoint, "--mode", "client", "--log-level", "info"]
+    agents = [procs.start([*SWARM, "agent", "--robot", r, *common, *(["--clock", "lockstep"] if r != "r1" else [])]) for r in ("r0", "r1", "r2")]
+    for a in agents:
+        a.wait_for_line("agent up", stream="stderr", timeout=UP_WITHIN)
+    t0 = time.monotonic()
+    sim = procs.start([*SWARM, "simulator", *common, "--duration", str(USELESS_RUN), "--tick-timeout", "2", "--max-missed-ticks", "3"])
+    rc, waited = exit_status(sim, 120.0, "the simulator with r1's agent answering no tick")
+    for p in procs.started:
+        tree.add_tree(p.pid)
+    out = sim.output()
+    why = [ln for ln in out.splitlines() if "r1" in ln and ("dropped" in ln or "INCOMPLETE" in ln)]
+    print(f"\n[alive but useless] r1's agent in real time: the 30 s lockstep run ended after {time.monotonic() - t0:.1f} s, "
+          f"exit {rc}; {why}")  # fmt: skip
+    assert rc == 1, out
+    assert "answered none of the last 3 ticks" in out and "its token is alive" in out, out
+    assert re.search(r"run INCOMPLETE: .*agents dropped: r1", out), out
+    assert "Traceback" not in out, out
+    for a in (agents[0], agents[2]):  # the others ran to the end: their stop tick
+        assert exit_status(a, 30.0, "a lockstep agent after the stop tick")[0] == 0, a.output()
+    agents[1].send_signal(signal.SIGTERM)
+    assert exit_status(agents[1], 10.0, "r1's agent after SIGTERM")[0] == 0, agents[1].output()
+    router.send_signal(signal.SIGTERM)
+    exit_status(router, 10.0, "router after SIGTERM")
+    nothing_left(procs, tree, "alive but useless")

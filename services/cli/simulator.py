@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CLIError, add_log_level, add_scenario_arguments, add_swarm_argument, nonneg_float, one_controller, positive_float, resolve_scenario
+from .common import (
+    CLIError,
+    add_log_level,
+    add_scenario_arguments,
+    add_swarm_argument,
+    nonneg_float,
+    one_controller,
+    positive_float,
+    positive_int,
+    resolve_scenario,
+)
 
 NAME = "simulator"
 HELP = "run the simulator service: poses, readings and odometry out, twists in"
@@ -30,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="off (with --realtime): publish poses and odometry only; swarm sense makes every reading (mixed swarms)")  # fmt: skip
     p.add_argument("--speed", type=positive_float, default=S.speed, help=f"real-time factor (default {S.speed:g})")
     p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")
+    p.add_argument("--max-missed-ticks", type=positive_int, default=S.max_missed_ticks,
+                   help=f"lockstep: drop an agent whose token is alive but that answered none of this many ticks in a row "
+                   f"(its robot stops; the run is incomplete) (default {S.max_missed_ticks})")  # fmt: skip
     p.add_argument("--tick-timeout", type=positive_float, default=S.tick_timeout, help=f"lockstep: longest wait for the agents' twists [s] (default {S.tick_timeout:g})")
     p.add_argument("--wait-agents", type=nonneg_float, default=S.wait_agents,
                    help=f"wait this long for all agents to be up before starting, and for one to come back when none is left [s] (default {S.wait_agents:g})")  # fmt: skip
@@ -54,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         clock="realtime" if args.realtime else "lockstep",
         cmd_timeout=args.cmd_timeout,
         tick_timeout=args.tick_timeout,
+        max_missed_ticks=args.max_missed_ticks,
         wait_agents=args.wait_agents,
         speed=args.speed,
     )

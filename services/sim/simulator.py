@@ -61,6 +61,9 @@ class SimulatorSettings:
     clock: str = "lockstep"
     cmd_timeout: float = DEADMAN_TIMEOUT  # [s] real time: a robot whose latest twist is older stops (the gateways' deadman too)
     tick_timeout: float = 2.0  # [s] lockstep: the longest wait for a tick's twists
+    # lockstep: an agent whose token is alive but that answers this many ticks in a row with nothing usable (no twist,
+    # or twists for other ticks: a real-time agent, a hung loop) is dropped, or every tick would wait tick_timeout for it
+    max_missed_ticks: int = 3
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
     max_outage: float = 300.0  # [s] the longest the run waits for a lost route to come back
     sensing: bool = True  # False (real time only): no readings; `swarm sense` makes them from the poses (mixed swarms)
@@ -68,6 +71,8 @@ class SimulatorSettings:
     block: int = 0
 
     def __post_init__(self) -> None:
+        if self.max_missed_ticks < 1:
+            raise ValueError(f"max_missed_ticks must be at least 1, not {self.max_missed_ticks}")
         if not self.sensing and self.clock == "lockstep":
             raise ValueError("sensing off needs the real-time clock: in lockstep every tick carries its robot's readings")
 
@@ -87,6 +92,7 @@ class SimResult:
     steps_planned: int = 0
     ended_early: str | None = None  # why the run stopped before its last step (None: it did not)
     outages: list[dict[str, float]] = field(default_factory=list)  # per outage: step, seconds without a route, seconds to resume
+    unresponsive: dict[str, str] = field(default_factory=dict)  # agents dropped with their token alive -> why
 
     @property
     def rmse(self) -> np.ndarray:
@@ -110,7 +116,8 @@ class SimResult:
         elif self.poses.shape[0] != self.steps_planned + 1:
             out.append(f"stopped at step {self.poses.shape[0] - 1} of {self.steps_planned}")
         if self.dropped_agents:
-            out.append(f"agents dropped: {', '.join(self.dropped_agents)}")
+            out.append(f"agents dropped: {', '.join(self.dropped_agents)}"
+                       + "".join(f" ({r}: {why})" for r, why in self.unresponsive.items()))  # fmt: skip
         if self.stats.get("missing_twists", 0):
             out.append(f"{self.stats['missing_twists']} twists missing")
         return out
@@ -137,6 +144,9 @@ class Simulator:
         self._alive_lock = threading.Lock()
         self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists", "ticks_resent")}
         self.dropped: list[str] = []
+        self.unresponsive: dict[str, str] = {}  # lockstep: agents dropped with their token alive -> why
+        self._missed: dict[str, int] = {}  # lockstep: ticks in a row each expected agent left unanswered
+        self._stale_from: dict[str, int] = {}  # ... and the twists for other ticks it sent meanwhile
         self.outages: list[dict[str, float]] = []
         self.ended_early: str | None = None
         self._seen: set[str] = set()  # agents alive at the previous step
@@ -298,6 +308,7 @@ class Simulator:
             steps,
             self.ended_early,
             list(self.outages),
+            dict(self.unresponsive),
         )
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
@@ -315,7 +326,7 @@ class Simulator:
         """Lockstep, before a step: True once some agent is alive; False (the run ends) when none comes back."""
         alive = self.alive_agents()
         self._note_departures(step, alive)
-        if alive:
+        if alive - self.unresponsive.keys():  # a dropped unresponsive agent's token drives nothing
             return True
         t0 = time.monotonic()
         # at step 0 the start has already waited wait_agents for the agents to come up
@@ -324,8 +335,8 @@ class Simulator:
         outage_from: float | None = None
         while not stop.is_set():
             now = time.monotonic()
-            if self.alive_agents():
-                log.warning("step %d: agents %s back after %.1f s; resuming", step, ", ".join(sorted(self.alive_agents())), now - t0)
+            if back := self.alive_agents() - self.unresponsive.keys():
+                log.warning("step %d: agents %s back after %.1f s; resuming", step, ", ".join(sorted(back)), now - t0)
                 if outage_from is not None:
                     self.outages.append({"step": step, "outage": now - outage_from, "resume": now - t0})
                 return True
@@ -341,7 +352,8 @@ class Simulator:
                     break
                 deadline = now + self.s.wait_agents  # the wait counts from the route's return
             if now > deadline:
-                self.ended_early = f"no live agent for {self.s.wait_agents:g} s (--wait-agents)"
+                self.ended_early = f"no live agent for {self.s.wait_agents:g} s (--wait-agents)" + (
+                    f" (dropped as unresponsive: {', '.join(sorted(self.unresponsive))})" if self.unresponsive else "")
                 break
             time.sleep(0.05)
         if self.ended_early:
@@ -402,7 +414,7 @@ class Simulator:
         obs = self.world.sense(self.rng)
         # who is expected is decided before the tick goes out: an agent whose token arrives meanwhile may have
         # subscribed too late for this tick, and waiting for it would stall the step
-        expected = self.alive_agents()
+        expected = self.alive_agents() - self.unresponsive.keys()
         t_tick = self._send_tick(obs, step)
         got: dict[str, tuple[float, float]] = {}
         deadline = time.monotonic() + self.s.tick_timeout
@@ -437,14 +449,43 @@ class Simulator:
                 continue
             if twist.tick != step:
                 self.stats["stale_twists"] += 1  # an answer to an older tick (or a real-time twist)
+                self._stale_from[robot] = self._stale_from.get(robot, 0) + 1  # type: ignore[index]
                 continue
             got[robot] = (twist.u, twist.omega)  # type: ignore[index]
             self.latency.append(arrived - t_tick)
             self.stats["twists"] += 1
         self.stats["missing_twists"] += len(expected - got.keys())
+        self._count_missed(step, expected, got.keys(), stop)
         u = np.array([got.get(n, (0.0, 0.0))[0] for n in self.names])
         w = np.array([got.get(n, (0.0, 0.0))[1] for n in self.names])
         self._apply(u, w)
+
+    def _count_missed(self, step: int, expected: set[str], answered, stop: threading.Event) -> None:  # type: ignore[no-untyped-def]
+        """After a tick: an expected agent that answered starts its count again; one that did not, with its token
+        still alive, counts a miss, and after ``max_missed_ticks`` in a row it is dropped (its robot stops for the
+        rest of the run): alive but useless, every tick would otherwise wait ``tick_timeout`` for it."""
+        if stop.is_set() or not self.connected():
+            return  # an interrupted tick or an outage: nobody's fault
+        alive = self.alive_agents()
+        for robot in expected:
+            if robot in answered:
+                self._missed[robot] = 0
+                self._stale_from[robot] = 0
+                continue
+            if robot not in alive:
+                continue  # gone: dropped as a departure
+            self._missed[robot] = self._missed.get(robot, 0) + 1
+            if self._missed[robot] < self.s.max_missed_ticks:
+                continue
+            stale = self._stale_from.get(robot, 0)
+            why = (f"answered none of the last {self.s.max_missed_ticks} ticks (to step {step}) within --tick-timeout "
+                   f"{self.s.tick_timeout:g} s, its token is alive; "
+                   + (f"{stale} twists for other ticks meanwhile (a real-time agent? start it with --clock lockstep)" if stale
+                      else "no twist at all (a hung or stopped agent?)"))  # fmt: skip
+            self.unresponsive[robot] = why
+            if robot not in self.dropped:
+                self.dropped.append(robot)
+            log.warning("agent %s dropped at step %d: it %s; its robot stops for the rest of the run", robot, step, why)
 
     def _realtime_step(self, step: int, t_start: float) -> None:
         dt = self.world.cfg.dt
