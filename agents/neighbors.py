@@ -18,7 +18,10 @@ from schemas.messages import Reading
 
 log = logging.getLogger("swarm.agent")
 MAX_NEIGHBORS = 64  # neighbours met on the fly; each costs a filter (512 particles)
-COUNTERS = ("readings", "superseded", "not_neighbor", "too_many_neighbors")
+# no range-and-bearing sensor reads a kilometre: a longer range is a publisher's error (a pose of 1e300 m made into a
+# reading), and folded into a filter it would command a speed of the same order (Basic: u = K_u * range)
+MAX_RANGE = 1000.0  # [m]
+COUNTERS = ("readings", "superseded", "not_neighbor", "too_many_neighbors", "implausible_readings")
 
 
 class Neighbors:
@@ -92,6 +95,10 @@ class Neighbors:
         readings of one neighbour the newer wins."""
         latest: dict[int, Reading] = {}
         for r in readings:
+            if not r.range <= MAX_RANGE:
+                self.stats["implausible_readings"] += 1
+                self._reject("implausible-reading", f"reading of {r.neighbor!r}: range {r.range:g} m (at most {MAX_RANGE:g})")
+                continue
             k = self.slot(r.neighbor)
             if k is None:
                 continue

@@ -117,3 +117,46 @@ def test_the_simulator_with_sensing_off_publishes_poses_and_no_readings(procs) -
         assert sim.wait(timeout=30) == 0, sim.output()
     print(f"sensing off: {counts}")
     assert counts["obs"] == 0 and counts["pose"] > 4 * 20 and counts["odom"] > 4 * 20
+
+
+# ------------------------------------------------------------------ what a pose can be
+
+def test_impossible_poses_are_counted_and_dropped_and_a_track_can_move() -> None:
+    """Found by a hostile operator: a Pose with x = 1e300 (finite, schema-valid) went through swarm sense as a range
+    of 1e300 m, uncounted; 100 m teleports, stamps 1e9 s ahead or going backwards and a second pose source for one
+    robot (last wins) were taken too. Now each is counted and dropped; two poses that continue each other from a new
+    place (a robot carried across the arena, a publisher restarted with a new clock) move the robot's track."""
+    core = VirtualSensing(settings(), np.random.default_rng(4), now=0.0)
+    assert core.update("a", 0.0, 0.0, 0.0, 0.0, t=0.0, source="tracker")
+    assert core.update("a", 0.01, 0.0, 0.0, 0.05, t=0.05, source="tracker")  # 0.2 m/s: a robot
+    assert not core.update("a", 1e300, 0.0, 0.0, 0.10, t=0.10, source="tracker")
+    assert not core.update("a", 100.0, 0.0, 0.0, 0.15, t=0.15, source="tracker")  # 100 m in 0.1 s
+    assert not core.update("a", 0.02, 0.0, 0.0, 0.20, t=1e9, source="tracker")
+    assert not core.update("a", 0.02, 0.0, 0.0, 0.25, t=0.01, source="tracker")  # earlier than the last kept (0.05)
+    assert not core.update("a", 0.02, 0.0, 0.0, 0.30, t=0.30, source="replay")  # a second publisher of a's pose
+    assert core.update("a", 0.03, 0.0, 0.0, 0.35, t=0.35, source="tracker")  # the track goes on from where it was
+    st = core.stats
+    assert (st["impossible_poses"], st["teleports"], st["future_stamps"], st["backwards_stamps"], st["second_source"]) == (1, 1, 1, 1, 1), st
+    assert core.poses["a"][:2] == (0.03, 0.0) and st["relocations"] == 0
+    # carried 2 m away and put down: the first pose there is a candidate, the second continues it: the track moves
+    assert not core.update("a", 2.03, 0.0, 0.0, 0.40, t=0.40, source="tracker")
+    assert core.update("a", 2.04, 0.0, 0.0, 0.45, t=0.45, source="tracker")
+    assert core.poses["a"][:2] == (2.04, 0.0) and st["relocations"] == 1 and st["teleports"] == 2
+    # readings are only ever made from poses kept: none from 1e300 m
+    for r, p in POSES.items():
+        core.update(r, *p, 10.0, t=10.0, source="tracker")
+    assert all(rd.range < 10 for readings in core.readings(10.0 + 1.0).values() for rd in readings)
+
+
+def test_an_agent_drops_a_reading_no_sensor_could_make() -> None:
+    """Downstream of any publisher: a reading of 1e300 m once killed a Bayesian agent (`u must be finite`) and made a
+    Basic one command u = 4.8e299 m/s. Now it is counted, rejected with its reason, and never reaches the filter."""
+    from agents.core.agent_step import AgentConfig
+    from agents.neighbors import MAX_RANGE, Neighbors
+    from schemas.messages import Reading
+
+    told: list[tuple[str, str]] = []
+    nb = Neighbors("r0", AgentConfig(controller="basic", noise=RangeBearingNoise.diagonal(0.5, 0.14)), ["r1", "r2"], reject=lambda reason, detail: told.append((reason, detail)))
+    obs = nb.observations([Reading(neighbor="r1", t=0.0, range=1e300, bearing=0.1), Reading(neighbor="r2", t=0.0, range=1.5, bearing=-0.2)])
+    assert obs.z.tolist() == [[1.5, -0.2]] and obs.slot.tolist() == [1]
+    assert nb.stats["implausible_readings"] == 1 and told == [("implausible-reading", f"reading of 'r1': range 1e+300 m (at most {MAX_RANGE:g})")]

@@ -31,7 +31,17 @@ from services.config.scenario import WorldSection
 from services.config.settings import Seconds, Settings, default
 
 log = logging.getLogger("swarm.sense")
-COUNTERS = ("poses", "readings", "out_of_range", "dropped", "stale_poses", "messages")
+COUNTERS = ("poses", "readings", "out_of_range", "dropped", "stale_poses", "messages",
+            "impossible_poses", "teleports", "backwards_stamps", "future_stamps", "relocations", "second_source")  # fmt: skip
+# What a pose can be (a pose beyond is a tracker's or a publisher's error, never a range to sense): every coordinate
+# within MAX_COORD of the origin; from one pose of a robot to its next, no faster than MAX_SPEED (jumps within
+# MIN_JUMP are jitter), its stamp never earlier, and never ahead of the time between their arrivals by more than
+# MAX_STAMP_LEAD. A pose that breaks one of these is held as a candidate: the next one continuing it (a robot
+# carried across the arena, a publisher restarted with a new clock) moves the robot's track there (a relocation).
+MAX_COORD = 1000.0  # [m] no lab arena is a kilometre across
+MAX_SPEED = 10.0  # [m/s] thirty times a Khepera III's 0.3 m/s
+MIN_JUMP = 0.5  # [m]
+MAX_STAMP_LEAD = 1.0  # [s]
 
 
 class SenseOptions(Settings, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -59,21 +69,62 @@ class SensingSettings:
     seed: int = 0
 
 
+def _discontinuity(a: tuple[float, ...], b: tuple[float, ...]) -> str | None:
+    """Why pose ``b`` (x, y, theta, received at, stamp) cannot follow pose ``a`` of the same robot, or None."""
+    if b[4] < a[4]:
+        return "backwards_stamps"
+    if (b[4] - a[4]) - (b[3] - a[3]) > MAX_STAMP_LEAD:
+        return "future_stamps"
+    d = float(np.hypot(b[0] - a[0], b[1] - a[1]))
+    if d > MIN_JUMP and d / max(b[3] - a[3], b[4] - a[4], 1e-3) > MAX_SPEED:
+        return "teleports"
+    return None
+
+
 class VirtualSensing:
     """Due readings of every observer from the latest poses; ``stats`` counts what was made and what was not."""
 
     def __init__(self, s: SensingSettings, rng: np.random.Generator, now: float) -> None:
         self.s = s
         self.rng = rng
-        self.poses: dict[str, tuple[float, float, float, float]] = {}  # robot -> (x, y, theta, received at)
+        self.poses: dict[str, tuple[float, float, float, float, float]] = {}  # robot -> (x, y, theta, received at, stamp)
+        self.sources: dict[str, str | None] = {}  # robot -> the source of its first pose
+        self._candidates: dict[str, tuple[float, float, float, float, float]] = {}  # a pose that broke its robot's track
+        self._second_noted: set[str] = set()
         self.pairs = [(i, j) for i in s.robots for j in s.neighbors.get(i, []) if j != i]
         period = 1.0 / s.obs_rate
         self.due = {pair: now + float(rng.uniform(0.0, period)) for pair in self.pairs}
         self.stats = {k: 0 for k in COUNTERS}
 
-    def update(self, robot: str, x: float, y: float, theta: float, now: float) -> None:
-        self.poses[robot] = (x, y, theta, now)
+    def update(self, robot: str, x: float, y: float, theta: float, now: float, t: float | None = None, source: str | None = None) -> bool:
+        """A pose of ``robot`` received at ``now`` [s], stamped ``t`` [s] (None: ``now``), from ``source``; False
+        when it is not possible (counted, dropped; see MAX_COORD)."""
+        t = now if t is None else t
+        if not (abs(x) <= MAX_COORD and abs(y) <= MAX_COORD):
+            self.stats["impossible_poses"] += 1
+            return False
+        first = self.sources.setdefault(robot, source)
+        if source is not None and first is not None and source != first:
+            # two publishers of one robot's pose (a replay onto a live swarm, a second tracker): the first one keeps it
+            self.stats["second_source"] += 1
+            if robot not in self._second_noted:
+                self._second_noted.add(robot)
+                log.warning("%s: poses from a second source (%s; its source is %s): dropped, counted in second_source", robot, source, first)
+            return False
+        pose = (x, y, theta, now, t)
+        last = self.poses.get(robot)
+        if last is not None and (why := _discontinuity(last, pose)) is not None:
+            cand = self._candidates.get(robot)
+            if cand is None or _discontinuity(cand, pose) is not None:
+                self._candidates[robot] = pose
+                self.stats[why] += 1
+                return False
+            self.stats["relocations"] += 1
+            log.warning("%s: its poses continue from (%.2f, %.2f) m at stamp %.3f s: its track moves there", robot, x, y, t)
+        self._candidates.pop(robot, None)
+        self.poses[robot] = pose
         self.stats["poses"] += 1
+        return True
 
     def readings(self, now: float) -> dict[str, list[Reading]]:
         """The readings due at ``now`` [s], per observer (pairs whose time has come are rescheduled)."""
@@ -132,7 +183,7 @@ class SensingService:
             pose = CODECS["pose"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=robot)
             if isinstance(pose, Pose):
                 with lock:
-                    core.update(robot, pose.x, pose.y, pose.theta, time.time())
+                    core.update(robot, pose.x, pose.y, pose.theta, time.time(), pose.t, pose.source)
 
         with ExitStack() as stack:
             pubs = {
