@@ -307,3 +307,42 @@ def test_analyze_explains_unaligned_poses(tmp_path: Path) -> None:
         rec._write(sink, f"swarm/demo/{r}/pose", encode(Pose(robot=r, t=0.1 * i + 0.05, seq=0, x=0.0, y=0.0, theta=0.0, source="tracker")), time.time_ns())
     sink.close()
     assert main(["analyze", str(tmp_path / "u.mcap"), "--out", str(tmp_path / "a")]) == 2
+
+
+# ------------------------------------------------------------------ replay's refusals (found by a hostile operator)
+
+SWARM_CLI = [sys.executable, "-m", "services.cli"]
+
+
+def test_replay_onto_a_live_swarm_is_refused_unless_asked_for(recorded, procs) -> None:  # type: ignore[no-untyped-def]
+    """`swarm replay` of a recording onto the swarm of a running `swarm sim` once ended with both saying `run
+    complete`, every rate doubled and the final RMSE 0.336 m instead of 0.074 m. Now it refuses (exit 2) while the
+    recorded swarm's own publishers of those keys are alive, naming them; keys nobody live publishes replay;
+    --onto-live replays with a warning."""
+    out, _ = recorded
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs.start([*SWARM_CLI, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+    bus = ["--connect", endpoint, "--mode", "client", "--as-fast-as-possible"]
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s, s.liveliness().declare_token("swarm/demo/world/alive/simulator"):
+        p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stdout + p.stderr
+        assert "live publishers (swarm/demo/world/alive/simulator)" in p.stderr and "--onto-live" in p.stderr, p.stderr
+        p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus, "--key", "swarm/demo/*/belief"], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0 and "replayed" in p.stdout, p.stdout + p.stderr  # beliefs: the agents', and none is alive
+        p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus, "--onto-live"], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0 and "warning: replaying onto live publishers" in p.stderr, p.stdout + p.stderr
+
+
+def test_replay_loop_over_nothing_and_absurd_speeds_end_with_one_line(recorded, procs) -> None:  # type: ignore[no-untyped-def]
+    """`swarm replay --loop --key 'swarm/nothere/**'` spun at 100 % CPU for ever; `--speed 1e-12` raised
+    OverflowError. Now the loop ends after a pass that replayed nothing (exit 1, said), and a speed outside
+    1e-3..1e6 is refused (exit 2)."""
+    out, _ = recorded
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs.start([*SWARM_CLI, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+    bus = ["--connect", endpoint, "--mode", "client"]
+    p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus, "--loop", "--key", "swarm/nothere/**"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and "nothing replayed" in p.stderr, p.stdout + p.stderr
+    for bad in ("1e-12", "1e300", "0"):
+        p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus, "--speed", bad], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and "Traceback" not in p.stderr and "a time scale from 0.001 to 1e+06" in p.stderr, p.stderr

@@ -152,6 +152,14 @@ def _stream(f: BinaryIO, wanted: set[str] | None) -> Iterator[Record]:
             yield Record(channel.topic, schema.name if schema else "", rec.log_time, rec.publish_time, rec.sequence, data)
 
 
+def topics(path: str | Path) -> list[str]:
+    """Every channel's topic of a complete recording, from its summary (the file's messages are not read)."""
+    check_recording(path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return sorted({c.topic for c in summary.channels.values()}) if summary is not None else []
+
+
 def read_metadata(path: str | Path, recover: bool = False) -> dict[str, dict[str, str]]:
     check_recording(path, recover)
     with open(path, "rb") as f:
