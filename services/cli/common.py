@@ -61,7 +61,6 @@ def number(convert: Callable[[str], V], ok: Callable[[V], bool], what: str) -> C
 
 positive_int = number(int, lambda v: v >= 1, "a positive integer")
 nonneg_int = number(int, lambda v: v >= 0, "an integer >= 0")
-positive_int = number(int, lambda v: v >= 1, "an integer >= 1")
 positive_float = number(float, lambda v: v > 0 and bool(np.isfinite(v)), "a positive number")
 nonneg_float = number(float, lambda v: v >= 0 and bool(np.isfinite(v)), "a number >= 0")
 
