@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -346,3 +347,73 @@ def test_replay_loop_over_nothing_and_absurd_speeds_end_with_one_line(recorded, 
     for bad in ("1e-12", "1e300", "0"):
         p = subprocess.run([*SWARM_CLI, "replay", str(out / "run.mcap"), *bus, "--speed", bad], capture_output=True, text=True, timeout=60)
         assert p.returncode == 2 and "Traceback" not in p.stderr and "a time scale from 0.001 to 1e+06" in p.stderr, p.stderr
+
+
+# ------------------------------------------------------------------ no recording lost (found by a hostile operator)
+
+
+def test_a_split_recording_never_overwrites_a_series_and_an_idle_one_writes_no_empty_files(tmp_path: Path, procs) -> None:  # type: ignore[no-untyped-def]
+    """`swarm record --split-duration 1 out/rec.mcap` silently overwrote an earlier run's rec_0000.mcap,
+    rec_0001.mcap, ..., and an idle split recorder kept writing empty files. Now a series by that name refuses to
+    start (exit 2, naming the file), and a file with no message in it is never closed for the next."""
+    earlier = tmp_path / "rec_0000.mcap"
+    earlier.write_bytes(b"an earlier run's recording")
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs.start([*SWARM_CLI, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+    bus = ["--connect", endpoint, "--mode", "client"]
+    p = subprocess.run([*SWARM_CLI, "record", str(tmp_path / "rec.mcap"), "--split-duration", "1", *bus], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and f"({earlier}): a new series would overwrite them" in p.stderr, p.stderr
+    assert earlier.read_bytes() == b"an earlier run's recording"
+    rec = procs.start([*SWARM_CLI, "record", str(tmp_path / "idle.mcap"), "--split-duration", "0.3", *bus])
+    rec.wait_for_line("recording", timeout=30)
+    time.sleep(2.0)  # idle for six split periods
+    rec.send_signal(signal.SIGINT)
+    assert rec.wait(timeout=20) == 0, rec.output()
+    files = sorted(tmp_path.glob("idle_*.mcap"))
+    assert [f.name for f in files] == ["idle_0000.mcap"], files
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounts a 1 MiB tmpfs: needs root (CI runs as root)")
+def test_a_full_disk_ends_the_recording_with_the_count_and_the_way_back(tmp_path: Path, procs) -> None:  # type: ignore[no-untyped-def]
+    """`swarm record` on a full filesystem ended with two chained `OSError: [Errno 28]` tracebacks, no stats, no
+    hint that --recover gets the flushed part back. Now: the counts, one RECORDING FAILED line naming the errno and
+    `swarm record --recover`, exit 1; and --recover does get the flushed messages back."""
+    from schemas.codec import encode
+    from schemas.messages import Pose
+
+    disk = tmp_path / "small"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], check=True)
+    try:
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        procs.start([*SWARM_CLI, "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+        rec = procs.start([*SWARM_CLI, "record", str(disk / "full.mcap"), "--chunk-seconds", "0.1", "--connect", endpoint, "--mode", "client"])
+        rec.wait_for_line("recording", timeout=30)
+        rng = np.random.default_rng(0)
+        with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as s:
+            pub = s.declare_publisher("swarm/demo/r0/pose", congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_until_matched(pub)
+            seq = 0
+            t_end = time.monotonic() + 60.0
+            while rec.poll() is None and time.monotonic() < t_end:  # random poses compress badly: the disk fills
+                for _ in range(200):
+                    x, y, th = rng.uniform(-1, 1, 3)
+                    pub.put(encode(Pose(robot="r0", t=seq * 0.001, seq=seq, x=float(x), y=float(y), theta=float(th))))
+                    seq += 1
+                time.sleep(0.01)
+        if rec.poll() is None:  # the recorder noticed nothing yet: stop it (its closing write fails on the full disk)
+            rec.send_signal(signal.SIGINT)
+        rc = rec.wait(timeout=30)
+        out = rec.output()
+        print(f"\n[full disk] sent {seq}; exit {rc}; {[ln for ln in out.splitlines() if 'recorded' in ln or 'FAILED' in ln]}")
+        assert rc == 1, out
+        assert "Traceback" not in out, out
+        assert "RECORDING FAILED" in out and "No space left on device" in out and f"swarm record --recover {disk / 'full.mcap'}" in out, out
+        assert re.search(r"recorded \d+ messages on", out), out
+        fixed = tmp_path / "fixed.mcap"
+        r = subprocess.run([*SWARM_CLI, "record", "--recover", str(disk / "full.mcap"), str(fixed)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        seqs = [rr.sequence for rr in read_records(fixed) if rr.topic != "/tf"]
+        assert len(seqs) > 1000 and seqs == list(range(len(seqs))), (len(seqs), seqs[:5])
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)

@@ -33,10 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from schemas.keys import Keys
     from services.config.paths import writable_file
-    from services.config.runtime import session, setup_logging, stop_on_signals
+    from services.config.runtime import EXIT_INCOMPLETE, session, setup_logging, stop_on_signals
     from services.config.zenoh_config import options_from_args
     from services.record.mcap_io import recover
-    from services.record.recorder import Recorder, RecorderSettings, format_stats
+    from services.record.recorder import Recorder, RecorderSettings, existing_series, format_report
 
     setup_logging(args.log_level)
     if args.recover:
@@ -60,10 +60,13 @@ def run(args: argparse.Namespace) -> int:
         split_duration=args.split_duration,
         chunk_seconds=args.chunk_seconds,
     )
+    if existing := existing_series(settings):
+        raise CLIError(f"{args.out}: {len(existing)} file(s) of a split recording by that name exist already ({existing[0]}"
+                       f"{', ...' if len(existing) > 1 else ''}): a new series would overwrite them; move them or choose another name")  # fmt: skip
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
         rec = Recorder(sess, settings)
         announce = f"recording {', '.join(args.key) or keys.all()} into {args.out} (Ctrl-C to stop)"
         sink = rec.run(stop, on_ready=lambda: print(announce, flush=True))
-    print(format_stats(sink, rec.rejections))
-    return 0
+    print(format_report(rec, sink))
+    return EXIT_INCOMPLETE if rec.error else 0

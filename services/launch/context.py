@@ -161,12 +161,12 @@ class RecorderThread:
 
     def finish(self) -> str:
         """Stop, and the recorder's report (files, messages per channel, sequence gaps, rejections)."""
-        from services.record.recorder import format_stats
+        from services.record.recorder import format_report
 
         self.__exit__()
         if self.sink is None:
             return f"recording {self.recorder.s.out} failed: see the log"
-        return format_stats(self.sink, self.recorder.rejections)
+        return format_report(self.recorder, self.sink)
 
 
 class RunContext:
@@ -211,7 +211,7 @@ class RunContext:
         """(the recorder's report or None when not recording, whether the recording failed)."""
         if self.recorder is None:
             return None, False
-        return self.recorder.finish(), self.recorder.sink is None
+        return self.recorder.finish(), self.recorder.sink is None or self.recorder.recorder.error is not None
 
     def view(self, swarm: str, where: str) -> None:
         """The browser viewer (services/view) on the launcher's session, its URL printed; stopped with the run."""

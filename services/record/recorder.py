@@ -10,9 +10,12 @@ gaps go into a ``recorder-stats`` metadata record at the end of each file and ar
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -54,6 +57,23 @@ class RecorderSettings:
     foxglove: bool = True
 
 
+def splitting(s: RecorderSettings) -> bool:
+    return s.split_size is not None or s.split_duration is not None
+
+
+def series_path(s: RecorderSettings, index: int) -> Path:
+    """File ``index`` of a split recording: OUT's stem, ``_NNNN``, its suffix."""
+    return s.out.with_name(f"{s.out.stem}_{index:04d}{s.out.suffix or '.mcap'}")
+
+
+def existing_series(s: RecorderSettings) -> list[Path]:
+    """The files of a split recording named like ``s.out``'s series that exist already (a new one would overwrite them)."""
+    if not splitting(s) or not s.out.parent.is_dir():
+        return []
+    pattern = re.compile(re.escape(s.out.stem) + r"_\d{4}" + re.escape(s.out.suffix or ".mcap") + "$")
+    return sorted(p for p in s.out.parent.iterdir() if pattern.match(p.name))
+
+
 class McapSink:
     """One MCAP file (or a series, when splitting) with lazily registered channels."""
 
@@ -65,14 +85,23 @@ class McapSink:
         self._open()
 
     def _path(self) -> Path:
-        if self.s.split_size is None and self.s.split_duration is None:
+        if not splitting(self.s):
             return self.s.out
-        return self.s.out.with_name(f"{self.s.out.stem}_{self.index:04d}{self.s.out.suffix or '.mcap'}")
+        return series_path(self.s, self.index)
 
     def _open(self) -> None:
         path = self._path()
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = open(path, "wb")
+        if splitting(self.s):
+            while True:  # a series never overwrites a file: one that appeared meanwhile keeps its number
+                try:
+                    self.f = open(path, "xb")
+                    break
+                except FileExistsError:
+                    self.index += 1
+                    path = self._path()
+        else:
+            self.f = open(path, "wb")
         self.files.append(path)
         self.w = Writer(self.f, chunk_size=self.s.chunk_size, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
         self.w.start(profile="", library="bayesian-rendezvous-swarm")
@@ -111,7 +140,7 @@ class McapSink:
             self.last_flush = now
         too_big = self.s.split_size is not None and self.f.tell() >= self.s.split_size
         too_old = self.s.split_duration is not None and now - self.opened >= self.s.split_duration
-        if too_big or too_old:
+        if (too_big or too_old) and self.stats:  # an idle recorder keeps its file: no series of empty ones
             self._close()
             self.index += 1
             self._open()
@@ -139,6 +168,7 @@ class Recorder:
         self.ready = threading.Event()
         self.sink: McapSink | None = None
         self.overflow = 0
+        self.error: str | None = None  # a write that failed (a full disk): the recording ended there
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self.q.qsize() >= QUEUE_LIMIT:
@@ -164,17 +194,35 @@ class Recorder:
             deadline = time.monotonic() + drain_seconds
             while time.monotonic() < deadline:
                 self._drain(sink, timeout=0.05)
+        except OSError as exc:  # a full disk, a vanished mount: the recording ends here, what was flushed stays readable
+            self._failed(sink, exc)
         finally:
             for sub in subs:
                 sub.undeclare()
             token.undeclare()
-            while not self.q.empty():
-                self._drain(sink, timeout=0.0)
-            if self.overflow:
-                self.rejections.add("recorder", "queue-overflow", f"{self.overflow} samples")
-                sink.stats.setdefault("_queue_overflow", ChannelStats()).messages = self.overflow
-            sink.close()
+            try:
+                if self.error is None:
+                    while not self.q.empty():
+                        self._drain(sink, timeout=0.0)
+                if self.overflow:
+                    self.rejections.add("recorder", "queue-overflow", f"{self.overflow} samples")
+                    sink.stats.setdefault("_queue_overflow", ChannelStats()).messages = self.overflow
+                sink.close()
+            except OSError as exc:
+                self._failed(sink, exc)
+                with contextlib.suppress(OSError):
+                    sink.f.close()
         return sink
+
+    def _failed(self, sink: McapSink, exc: OSError) -> None:
+        if self.error is not None:
+            return
+        current = sink.files[-1] if sink.files else self.s.out
+        self.error = (f"recording {current}: writing failed ({exc.strerror or exc}) after "
+                      f"{sum(st.messages for st in sink.total.values())} messages; the rest was not recorded. What was "
+                      f"flushed (every chunk closed, at least every {self.s.chunk_seconds:g} s) is readable: "
+                      f"swarm record --recover {current} FIXED.mcap")  # fmt: skip
+        log.error("%s", self.error)
 
     def _drain(self, sink: McapSink, timeout: float) -> None:
         try:
@@ -211,3 +259,8 @@ def format_stats(sink: McapSink, rejections: Rejections) -> str:
     rej = rejections.by_reason()
     lines.append(f"rejected payloads: {rej or 0}")
     return "\n".join(lines)
+
+
+def format_report(rec: "Recorder", sink: McapSink) -> str:
+    """The recorder's closing lines: the stats, and the failure with its way back when a write failed."""
+    return format_stats(sink, rec.rejections) + (f"\nRECORDING FAILED: {rec.error}" if rec.error else "")
