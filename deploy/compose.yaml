@@ -25,7 +25,7 @@ services:
     environment: {PYTHONUNBUFFERED: '1'}
     restart: 'no'
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, world/simulator]
+      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --swarm, compose, --window, '0', --quiet, --expect, world/simulator]
       interval: 15s
       timeout: 10s
       retries: 6
@@ -42,7 +42,7 @@ services:
     environment: {PYTHONUNBUFFERED: '1'}
     restart: on-failure
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r0/agent]
+      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --swarm, compose, --window, '0', --quiet, --expect, r0/agent]
       interval: 15s
       timeout: 10s
       retries: 6
@@ -59,7 +59,7 @@ services:
     environment: {PYTHONUNBUFFERED: '1'}
     restart: on-failure
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r1/agent]
+      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --swarm, compose, --window, '0', --quiet, --expect, r1/agent]
       interval: 15s
       timeout: 10s
       retries: 6
@@ -76,7 +76,7 @@ services:
     environment: {PYTHONUNBUFFERED: '1'}
     restart: on-failure
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r2/agent]
+      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --swarm, compose, --window, '0', --quiet, --expect, r2/agent]
       interval: 15s
       timeout: 10s
       retries: 6
@@ -93,7 +93,7 @@ services:
     environment: {PYTHONUNBUFFERED: '1'}
     restart: on-failure
     healthcheck:
-      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --window, '0', --quiet, --expect, r3/agent]
+      test: [CMD, swarm, status, --connect, 'tcp/router:7447', --swarm, compose, --window, '0', --quiet, --expect, r3/agent]
       interval: 15s
       timeout: 10s
       retries: 6

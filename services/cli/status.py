@@ -19,11 +19,13 @@ DESCRIPTION = (
 def _expected(text: str) -> str:
     """ROBOT/ROLE or SWARM/ROBOT/ROLE, the role one of the roles table's (a robot's: agent, gateway; the world's:
     simulator, sense, tracker, recorder, viewer): a misspelt health check is refused, not forever unhealthy."""
-    from schemas.keys import ROBOT_ROLES, WORLD, WORLD_ROLES
+    from schemas.keys import NAME, ROBOT_ROLES, WORLD, WORLD_ROLES
 
     parts = text.split("/")
     if len(parts) not in (2, 3) or not all(parts):
         raise argparse.ArgumentTypeError(f"expected ROBOT/ROLE (e.g. r0/agent, world/simulator) or SWARM/ROBOT/ROLE, got {text!r}")
+    if bad := [p for p in parts if not NAME.match(p)]:  # a wildcard would never be one process: never healthy
+        raise argparse.ArgumentTypeError(f"{text!r}: {bad[0]!r} is not a name (letters, digits, _ and -; no wildcards: one --expect per process)")
     robot, role = parts[-2], parts[-1]
     roles = WORLD_ROLES if robot == WORLD else ROBOT_ROLES
     if role not in roles:
@@ -37,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swarm", type=swarm_name, metavar="NAME", help="only this swarm (default: every swarm on the router)")
     p.add_argument("--window", type=nonneg_float, default=1.0, help="listen this long for the message rates [s] (default 1; 0: tokens only)")
     p.add_argument("--expect", type=_expected, action="append", default=[], metavar="ROBOT/ROLE",
-                   help="exit 1 unless this process is alive, e.g. r0/agent or world/simulator (repeatable)")  # fmt: skip
+                   help="exit 1 unless this process is healthy, e.g. r0/agent or world/simulator (repeatable): its token alive "
+                   "(in --swarm, or in the one swarm that has it) and, with --window > 0, its own output seen in the window "
+                   "(an agent's cmd_vel, a gateway's odom, the simulator's clock or poses, sense's obs, a tracker's poses)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="print nothing; the exit status only")
     add_zenoh_arguments(p, default_mode="client")
 
@@ -61,10 +65,10 @@ def run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(f"swarm status: {exc}")
         return EXIT_INCOMPLETE
-    missing = board.missing(args.expect)
+    bad = board.unhealthy(args.expect, args.window)
     if not args.quiet:
         print(f"router at {', '.join(opts.connect) or 'the configured endpoints'} answered")
         print(format_board(board, args.window, now))
-        if missing:
-            print(f"not alive: {', '.join(missing)}")
-    return EXIT_INCOMPLETE if missing else EXIT_OK
+        if bad:
+            print("not healthy: " + "; ".join(f"{entry} ({why})" for entry, why in bad))
+    return EXIT_INCOMPLETE if bad else EXIT_OK

@@ -129,9 +129,10 @@ def _identity_config(name: str) -> str:
     return f"/config/{SECURE}/clients/{name}.json5"
 
 
-def _status_check(*expect: str, interval: str = "15s", router: str = "router", secure: bool = False) -> dict:
+def _status_check(*expect: str, interval: str = "15s", router: str = "router", secure: bool = False, swarm: str | None = None) -> dict:
     where = ["--zenoh-config", _identity_config("status")] if secure else ["--connect", f"tcp/{router}:{ROUTER_PORT}"]
-    cmd = ["CMD", "swarm", "status", *where, "--window", "0", "--quiet"]
+    # in its own swarm: another swarm's r0 on the same router must not make this one's r0 healthy
+    cmd = ["CMD", "swarm", "status", *where, *(["--swarm", swarm] if swarm else []), "--window", "0", "--quiet"]
     for e in expect:
         cmd += ["--expect", e]
     # each check is a fresh interpreter (about 0.3 s of CPU): every 15 s, but every 5 s where a service waits on it
@@ -167,7 +168,7 @@ def compose_document(s: ComposeSettings) -> dict:
         return ["--mode", "client", "--connect", f"tcp/{routers[host]}:{ROUTER_PORT}", "--swarm", s.swarm, "--log-level", s.log_level]
 
     def check(*expect: str, interval: str = "15s", host: int = 0) -> dict:
-        return _status_check(*expect, interval=interval, router=routers[host], secure=s.secure)
+        return _status_check(*expect, interval=interval, router=routers[host], secure=s.secure, swarm=s.swarm)
 
     def placed(svc: dict, host: int, router_ready: str) -> dict:
         svc["depends_on"] = {routers[host]: {"condition": router_ready}}

@@ -14,9 +14,13 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from schemas.keys import ROBOT_KINDS, ROOT
+from schemas.keys import ROBOT_KINDS, ROOT, WORLD
 
 KINDS = (*ROBOT_KINDS, "clock")
+# What a healthy process publishes itself, per role (a robot's keys, or for the world services any robot's): an
+# agent its twists, a gateway its robot's odometry, the simulator its clock or the poses, sense the readings, a
+# tracker the poses. The recorder and the viewer publish nothing: their token is all there is to see.
+OWN_OUTPUT = {"agent": ("cmd_vel",), "gateway": ("odom",), "simulator": ("clock", "pose"), "sense": ("obs",), "tracker": ("pose",)}
 
 
 @dataclass
@@ -81,10 +85,30 @@ class StatusBoard:
         with self._lock:
             return [self.robots[k] for k in sorted(self.robots, key=lambda k: (k[0], k[1] == "world", len(k[1]), k[1]))]
 
-    def missing(self, expected: list[str]) -> list[str]:
-        """Of ``ROBOT/ROLE`` entries (``SWARM/ROBOT/ROLE`` across swarms), those with no alive token."""
-        alive = {f"{r.robot}/{role}" for r in self.rows() for role in r.roles} | {f"{r.swarm}/{r.robot}/{role}" for r in self.rows() for role in r.roles}
-        return [e for e in expected if e not in alive]
+    def unhealthy(self, expected: list[str], window: float) -> list[tuple[str, str]]:
+        """Of ``ROBOT/ROLE`` entries (``SWARM/ROBOT/ROLE``; ROBOT/ROLE in the survey's swarm, or the one swarm that
+        has it), those not healthy, with why: no token; a token in several swarms (which one is meant?); or, over a
+        listening ``window`` > 0, a token but none of the process's own output (OWN_OUTPUT: a hung or stopped
+        agent keeps its token, and the messages *to* its robot are not its)."""
+        rows = self.rows()
+        out = []
+        for entry in expected:
+            parts = entry.split("/")
+            robot, role = parts[-2], parts[-1]
+            swarms = sorted({r.swarm for r in rows if r.robot == robot and role in r.roles and (len(parts) == 2 or r.swarm == parts[0])})
+            if not swarms:
+                out.append((entry, "no token"))
+                continue
+            if len(swarms) > 1:
+                out.append((entry, f"alive in several swarms ({', '.join(swarms)}): give --swarm, or SWARM/ROBOT/ROLE"))
+                continue
+            kinds = OWN_OUTPUT.get(role, ())
+            if window <= 0 or not kinds:
+                continue
+            mine = [r for r in rows if r.swarm == swarms[0] and (r.robot == robot or robot == WORLD)]
+            if not any(r.messages.get(k) for r in mine for k in kinds):
+                out.append((entry, f"its token is alive, but no {' or '.join(kinds)} of its own in {window:g} s"))
+        return out
 
 
 def survey(session: zenoh.Session, board: StatusBoard, window: float, timeout: float = 2.0) -> None:
