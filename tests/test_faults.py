@@ -425,3 +425,47 @@ def test_an_agent_alive_but_useless_is_dropped_after_its_missed_ticks(procs, tmp
     router.send_signal(signal.SIGTERM)
     exit_status(router, 10.0, "router after SIGTERM")
     nothing_left(procs, tree, "alive but useless")
+
+
+# ---------------------------------------------------------------------------------- a real-time outage, said
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_a_real_time_run_that_spent_its_steps_in_deadman_says_so_and_is_incomplete(tmp_path: Path, caplog) -> None:  # type: ignore[no-untyped-def]
+    """Found by a hostile operator: a secure real-time compose swarm whose router was killed for 8.6 s and whose
+    simulator was cut off for 5 s printed `deadman_stops 796` (38 % of robot-steps), logged nothing about either
+    outage, then `run complete`, exit 0. Here r1's agent is stopped (SIGSTOP) for 3 s of a 12 s real-time run:
+    the simulator says when r1's deadman began and how long it held, and a run whose robots stood in deadman for
+    more than --max-deadman-share (5 %) of their steps is INCOMPLETE, saying the share."""
+    import logging
+    import threading
+
+    import msgspec
+
+    from services.config.scenario import PROFILES
+    from services.launch import sim as launcher
+
+    caplog.set_level(logging.INFO, logger="swarm")
+    scn = msgspec.structs.replace(PROFILES["fig6b"], runs=1, duration=12.0, world=msgspec.structs.replace(PROFILES["fig6b"].world, robots=2))
+    settings = launcher.LaunchSettings(scenario=scn, out=tmp_path / "out", swarm=f"faults-deadman-{os.getpid()}", clock="realtime", log_level="info")
+    box: dict[str, object] = {}
+    stopped = threading.Event()
+
+    def progress(k: int, t: float, pose) -> None:  # type: ignore[no-untyped-def]
+        if k == 40 and not stopped.is_set():  # 2.6 s in: every agent is driving
+            stopped.set()
+            victim = next(a for a in box["agents"] if " --robot r1 " in f" {cmdline(a.pid)} ")  # type: ignore[attr-defined]
+            victim.send_signal(signal.SIGSTOP)
+            threading.Timer(3.0, lambda: victim.send_signal(signal.SIGCONT)).start()
+
+    res = launcher.launch(settings, threading.Event(), progress=progress, on_agents=lambda agents: box.__setitem__("agents", agents),
+                          finish=lambda r: launcher.report(settings, r))  # fmt: skip
+    notes = [r.getMessage() for r in caplog.records if "deadman" in r.getMessage()]
+    verdict = res.report.splitlines()[-1]
+    print(f"\n[3 s in deadman] deadman share {100 * res.deadman_share:.1f} %; {notes}; {verdict}")
+    assert stopped.is_set(), res.report
+    assert any(n.startswith("r1: no twist for") and "stopped (deadman)" in n for n in notes), notes
+    assert any(n.startswith("r1: twists again") and "in deadman" in n for n in notes), notes
+    assert 0.05 < res.deadman_share < 0.4, res.deadman_share
+    assert not res.complete and verdict.startswith("run INCOMPLETE") and "held by the deadman" in verdict, res.report

@@ -417,3 +417,31 @@ def test_a_full_disk_ends_the_recording_with_the_count_and_the_way_back(tmp_path
         assert len(seqs) > 1000 and seqs == list(range(len(seqs))), (len(seqs), seqs[:5])
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_analyze_says_what_the_recording_lost(tmp_path: Path) -> None:
+    """Found by a hostile operator: a recorder counted 235 gaps per channel over a 15 s outage, and `swarm analyze`
+    said nothing of the hole. Now it reports the recorder's sequence gaps and the longest time without poses (and
+    summary.csv has both)."""
+    from schemas.messages import Pose
+    from services.record.recorder import McapSink, _json
+
+    sink = McapSink(RecorderSettings(out=tmp_path / "hole.mcap"))
+    seq = 0
+    for k in range(400):  # 2 robots at 15.6 Hz; between 10 s and 25 s nothing reached the recorder
+        t = k * 0.064
+        if 10.0 < t < 25.0:
+            seq += 1  # published, never received: a sequence gap
+            continue
+        for r, x in (("r0", 0.0), ("r1", 1.0)):
+            msg = Pose(robot=r, t=t, seq=seq, x=x, y=0.0, theta=0.0)
+            sink.write(f"swarm/demo/{r}/pose", "pose", _json.encode(msg), int(t * 1e9) + 1, int(t * 1e9), seq)
+        seq += 1
+    sink.close()
+    text = analyze_file(tmp_path / "hole.mcap", tmp_path / "a")
+    print(text)
+    lost = sum(1 for k in range(400) if 10.0 < k * 0.064 < 25.0)
+    assert f"recording gaps: {2 * lost} messages never reached the recorder (sequence gaps) on 2 of 2 channels" in text, text
+    assert re.search(r"recording hole: no pose for 15\.\d s \(from 9\.98 s to 25\.0\d s\)", text), text
+    row = next(csv.DictReader(open(tmp_path / "a" / "summary.csv")))
+    assert int(row["sequence_gaps"]) == 2 * lost and 14.9 < float(row["longest_hole_s"]) < 15.2, row

@@ -63,6 +63,7 @@ positive_int = number(int, lambda v: v >= 1, "a positive integer")
 nonneg_int = number(int, lambda v: v >= 0, "an integer >= 0")
 positive_float = number(float, lambda v: v > 0 and bool(np.isfinite(v)), "a positive number")
 nonneg_float = number(float, lambda v: v >= 0 and bool(np.isfinite(v)), "a number >= 0")
+share = number(float, lambda v: 0 <= v <= 1, "a share from 0 to 1")
 
 
 def robot_name(text: str) -> str:

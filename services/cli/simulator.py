@@ -14,6 +14,7 @@ from .common import (
     positive_float,
     positive_int,
     resolve_scenario,
+    share,
 )
 
 NAME = "simulator"
@@ -39,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensing", choices=("on", "off"), default="on",
                    help="off (with --realtime): publish poses and odometry only; swarm sense makes every reading (mixed swarms)")  # fmt: skip
     p.add_argument("--speed", type=positive_float, default=S.speed, help=f"real-time factor (default {S.speed:g})")
+    p.add_argument("--max-deadman-share", type=share, default=S.max_deadman_share,
+                   help=f"real time: a run whose robots stood in deadman for more than this share of their steps is incomplete "
+                   f"(an outage, a cut network, agents too slow) (default {S.max_deadman_share:g})")  # fmt: skip
     p.add_argument("--cmd-timeout", type=positive_float, default=S.cmd_timeout, help=f"deadman: stop a robot whose command is older [s] (default {S.cmd_timeout:g})")
     p.add_argument("--max-missed-ticks", type=positive_int, default=S.max_missed_ticks,
                    help=f"lockstep: drop an agent whose token is alive but that answered none of this many ticks in a row "
@@ -66,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         swarm=args.swarm,
         clock="realtime" if args.realtime else "lockstep",
         cmd_timeout=args.cmd_timeout,
+        max_deadman_share=args.max_deadman_share,
         tick_timeout=args.tick_timeout,
         max_missed_ticks=args.max_missed_ticks,
         wait_agents=args.wait_agents,

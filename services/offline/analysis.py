@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from numpy.typing import NDArray
 from agents.core.geometry import wrap_angle
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from services.config.scenario import ScenarioError, decode_scenario
-from services.record.mcap_io import MANIFEST, read_metadata, read_records
+from services.record.mcap_io import MANIFEST, STATS, read_metadata, read_records
 
 
 def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[NDArray, NDArray, int, float]:
@@ -127,6 +128,38 @@ def _utc(t: float) -> str:
     return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
 
 
+HOLE = 1.0  # [s] (and at least 5 pose periods) without a pose sample: a hole in the recording, said
+
+
+def recording_gaps(path: Path, times: NDArray, recover: bool = False) -> tuple[int, float, list[str]]:
+    """What the recording lost: (sequence gaps the recorder counted over every channel, the longest hole without
+    poses [s], one line each to say). The gaps come from the recorder's own stats (``recorder-stats``: messages
+    that never reached it, per channel); the hole from the poses' instants."""
+    stats = read_metadata(path, recover=recover).get(STATS, {})
+    per = {}
+    for topic, text in stats.items():
+        try:
+            per[topic] = int(json.loads(text).get("gaps", 0))
+        except (ValueError, AttributeError, TypeError):
+            continue
+    gaps = sum(per.values())
+    lines = []
+    if gaps:
+        worst = max(per, key=per.__getitem__)
+        lines.append(f"recording gaps: {gaps} messages never reached the recorder (sequence gaps) on "
+                     f"{sum(1 for v in per.values() if v)} of {len(per)} channels; most on {worst}: {per[worst]}")  # fmt: skip
+    elif not stats:
+        lines.append("recording gaps: unknown (no recorder-stats in the file: a recovered or foreign recording)")
+    hole, at = 0.0, 0.0
+    if times.size > 2:
+        d = np.diff(times)
+        k = int(np.argmax(d))
+        if d[k] > max(HOLE, 5 * float(np.median(d))):
+            hole, at = float(d[k]), float(times[k])
+            lines.append(f"recording hole: no pose for {hole:.1f} s (from {at:.2f} s to {at + hole:.2f} s)")
+    return gaps, hole, lines
+
+
 def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
     from services.offline.plots import plot_rmse, plot_trajectories
     from services.offline.results import write_rmse_csv
@@ -140,6 +173,8 @@ def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
     except (KeyError, ScenarioError):
         arena = float(np.ptp(poses[..., :2])) or 1.0
     rmse = pairwise_rmse(poses)
+    gaps, hole, gap_lines = recording_gaps(path, times, recover)
+    notes += gap_lines
     out.mkdir(parents=True, exist_ok=True)
     write_rmse_csv(out / "rmse.csv", times, {label: rmse[None]})
     t_conv = time_below(rmse, times)
@@ -148,8 +183,8 @@ def analyze_file(path: Path, out: Path, recover: bool = False) -> str:
     plot_trajectories({label: poses}, out / "trajectories.png", arena, title=f"{path.name}: paths")
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["robots", "samples", "t_start", "t_end", "rmse_start", "rmse_end", "t_below_0.2m"])
-        w.writerow([len(robots), len(times), f"{times[0]:.3f}", f"{times[-1]:.3f}", f"{rmse[0]:.6f}", f"{rmse[-1]:.6f}", conv])
+        w.writerow(["robots", "samples", "t_start", "t_end", "rmse_start", "rmse_end", "t_below_0.2m", "sequence_gaps", "longest_hole_s"])
+        w.writerow([len(robots), len(times), f"{times[0]:.3f}", f"{times[-1]:.3f}", f"{rmse[0]:.6f}", f"{rmse[-1]:.6f}", conv, gaps, f"{hole:.3f}"])
     return (
         f"{path}: {len(robots)} robots ({', '.join(robots)}), {len(times)} pose samples from {times[0]:.2f} to {times[-1]:.2f} s\n"
         + "".join(f"{n}\n" for n in notes)

@@ -64,6 +64,9 @@ class SimulatorSettings:
     # lockstep: an agent whose token is alive but that answers this many ticks in a row with nothing usable (no twist,
     # or twists for other ticks: a real-time agent, a hung loop) is dropped, or every tick would wait tick_timeout for it
     max_missed_ticks: int = 3
+    # real time: a run whose robots stood in deadman (no fresh twist) for more than this share of their steps is
+    # incomplete: an outage of the router, a network cut or agents too slow, however the run ended
+    max_deadman_share: float = 0.05
     wait_agents: float = 60.0  # [s] long enough for N fresh interpreters to import numpy and zenoh on a loaded machine
     max_outage: float = 300.0  # [s] the longest the run waits for a lost route to come back
     sensing: bool = True  # False (real time only): no readings; `swarm sense` makes them from the poses (mixed swarms)
@@ -93,6 +96,13 @@ class SimResult:
     ended_early: str | None = None  # why the run stopped before its last step (None: it did not)
     outages: list[dict[str, float]] = field(default_factory=list)  # per outage: step, seconds without a route, seconds to resume
     unresponsive: dict[str, str] = field(default_factory=dict)  # agents dropped with their token alive -> why
+    max_deadman_share: float = 1.0  # real time: the most of the robot-steps the deadman may hold for a complete run
+
+    @property
+    def deadman_share(self) -> float:
+        """Of every robot's steps, the share its deadman held it still (real time; 0 in lockstep)."""
+        steps = (self.poses.shape[0] - 1) * len(self.names)
+        return self.stats.get("deadman_stops", 0) / steps if steps else 0.0
 
     @property
     def rmse(self) -> np.ndarray:
@@ -106,6 +116,7 @@ class SimResult:
             and self.poses.shape[0] == self.steps_planned + 1
             and not self.dropped_agents
             and self.stats.get("missing_twists", 0) == 0
+            and self.deadman_share <= self.max_deadman_share
         )
 
     def faults(self) -> list[str]:
@@ -120,6 +131,9 @@ class SimResult:
                        + "".join(f" ({r}: {why})" for r, why in self.unresponsive.items()))  # fmt: skip
         if self.stats.get("missing_twists", 0):
             out.append(f"{self.stats['missing_twists']} twists missing")
+        if self.deadman_share > self.max_deadman_share:
+            out.append(f"robots held by the deadman (no fresh twist) for {100 * self.deadman_share:.1f} % of their steps "
+                       f"(at most {100 * self.max_deadman_share:g} %)" + (f"; {len(self.outages)} outage(s) of the route" if self.outages else ""))  # fmt: skip
         return out
 
 
@@ -151,6 +165,8 @@ class Simulator:
         self.ended_early: str | None = None
         self._seen: set[str] = set()  # agents alive at the previous step
         self._latest: dict[str, tuple[float, float, float]] = {}  # realtime: robot -> (u, omega, arrival time)
+        self._held: dict[str, float] = {}  # realtime: robots in deadman -> since when [s, monotonic]
+        self._route_lost: float | None = None  # realtime: when the route to the swarm went [s, monotonic]
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
@@ -309,6 +325,7 @@ class Simulator:
             self.ended_early,
             list(self.outages),
             dict(self.unresponsive),
+            self.s.max_deadman_share if self.s.clock == "realtime" else 1.0,
         )
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
@@ -506,6 +523,7 @@ class Simulator:
         obs = self.world.sense(self.rng)
         self._publish_state(obs, None)
         now = time.monotonic()
+        self._note_route(step, now)
         u = np.zeros(len(self.names))
         w = np.zeros(len(self.names))
         for i, n in enumerate(self.names):
@@ -514,9 +532,25 @@ class Simulator:
                 continue
             if (now - cmd[2]) * self.s.speed > self.s.cmd_timeout:
                 self.stats["deadman_stops"] += 1
+                if n not in self._held:  # said once per stop, not per step: when it began and, below, how long it lasted
+                    self._held[n] = now
+                    log.warning("%s: no twist for %.2f s at step %d: stopped (deadman)", n, now - cmd[2], step)
                 continue
+            if (since := self._held.pop(n, None)) is not None:
+                log.warning("%s: twists again at step %d, after %.1f s in deadman", n, step, now - since)
             u[i], w[i] = cmd[0], cmd[1]
         self._apply(u, w)
+
+    def _note_route(self, step: int, now: float) -> None:
+        """Real time: say when this simulator loses its route to the swarm and when it is back (an outage)."""
+        up = self.connected()
+        if not up and self._route_lost is None:
+            self._route_lost = now
+            log.warning("step %d: this simulator has no route to the swarm (no router or peer): its robots stop on their deadman", step)
+        elif up and self._route_lost is not None:
+            log.warning("step %d: the route to the swarm is back after %.1f s", step, now - self._route_lost)
+            self.outages.append({"step": step, "outage": now - self._route_lost, "resume": now - self._route_lost})
+            self._route_lost = None
 
     def _apply(self, u: np.ndarray, w: np.ndarray) -> None:
         su, sw = self.world.cfg.saturation.apply(u, w)
