@@ -445,3 +445,51 @@ def test_analyze_says_what_the_recording_lost(tmp_path: Path) -> None:
     assert re.search(r"recording hole: no pose for 15\.\d s \(from 9\.98 s to 25\.0\d s\)", text), text
     row = next(csv.DictReader(open(tmp_path / "a" / "summary.csv")))
     assert int(row["sequence_gaps"]) == 2 * lost and 14.9 < float(row["longest_hole_s"]) < 15.2, row
+
+
+def test_analyze_and_refilter_leave_out_odd_messages_and_say_so(tmp_path: Path) -> None:
+    """Found by a hostile operator: on a valid MCAP with odd messages (a pose without x, robot as a list, a JSON
+    array, odom without robot, x null, non-JSON bytes) swarm analyze and refilter gave KeyError/TypeError or a
+    misleading "--recover" hint; a robot field that contradicts the topic was believed; a duplicated channel doubled
+    refilter's steps. Now each is left out, counted by reason and said; the run's own messages give the same result."""
+    from mcap.writer import Writer
+
+    from schemas.messages import Odometry, Pose, RangeBearing, Twist
+    from services.offline.refilter import load_recording
+    from services.record.mcap_io import schema_bytes, schema_name
+
+    path = tmp_path / "odd.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        ids = {k: w.register_schema(schema_name(k), "jsonschema", schema_bytes(k)) for k in ("pose", "odom", "obs", "cmd_vel")}
+        ch = {(r, k): w.register_channel(f"swarm/demo/{r}/{k}", "json", ids[k]) for r in ("r0", "r1") for k in ids}
+        dup = w.register_channel("swarm/demo/r0/odom", "json", ids["odom"])  # a second channel of one topic
+        enc = msgspec.json.encode
+        for k in range(100):
+            t = k * 0.064
+            ns = int(t * 1e9)
+            for i, r in enumerate(("r0", "r1")):
+                w.add_message(ch[(r, "pose")], ns, enc(Pose(robot=r, t=t, seq=k, x=float(i), y=0.0, theta=0.0)), ns, k)
+                odom = enc(Odometry(robot=r, t=t, seq=k, u=0.0, omega=0.0, x=0.0, y=0.0, theta=0.0, tick=k))
+                w.add_message(ch[(r, "odom")], ns, odom, ns, k)
+                if r == "r0":
+                    w.add_message(dup, ns, odom, ns, k)
+                w.add_message(ch[(r, "obs")], ns, enc(RangeBearing(robot=r, t=t, seq=k, readings=[], tick=k)), ns, k)
+                w.add_message(ch[(r, "cmd_vel")], ns, enc(Twist(robot=r, t=t, seq=k, u=0.0, omega=0.0, tick=k)), ns, k)
+        odd = [b'{"robot": "r0", "t": 1.0, "seq": 500, "y": 0.0, "theta": 0.0}', b'{"robot": ["r0"], "t": 1.0, "seq": 501, "x": 0, "y": 0, "theta": 0}',
+               b"[1, 2, 3]", b'{"robot": "r0", "t": 1.0, "seq": 502, "x": null, "y": 0.0, "theta": 0.0}', b"\xff\xfe not json",
+               b'{"robot": "r1", "t": 1.0, "seq": 503, "x": 50.0, "y": 0.0, "theta": 0.0}']  # fmt: skip  (the last: r1's pose on r0's topic)
+        for j, data in enumerate(odd):
+            w.add_message(ch[("r0", "pose")], 10**9 + j, data, 10**9, 500 + j)
+        w.add_message(ch[("r0", "odom")], 10**9, b'{"t": 1.0, "seq": 9, "u": 0, "omega": 0, "x": 0, "y": 0, "theta": 0}', 10**9, 9)
+        w.finish()
+    text = analyze_file(path, tmp_path / "a")
+    print(text)
+    assert "left out 6 recorded messages: 4 invalid, 1 not-json, 1 robot-mismatch" in text, text
+    assert "RMSE 1.000 -> 1.000 m" in text  # r1's pose of 50 m on r0's topic was not believed
+    rec = load_recording(path)
+    assert rec.rejected == {"duplicate": 100, "invalid": 5, "not-json": 1, "robot-mismatch": 1}, rec.rejected
+    assert len(rec.odom["r0"]) == 100  # the duplicated channel does not double r0's steps
+    p = subprocess.run([*SWARM_CLI, "refilter", str(path), "--controller", "basic", "--out", str(tmp_path / "re")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and "left out 107 recorded messages: 100 duplicate, 5 invalid, 1 not-json, 1 robot-mismatch" in p.stdout and "Traceback" not in p.stderr, p.stdout + p.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from numpy.typing import NDArray
 from agents.core.geometry import wrap_angle
 from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from services.config.scenario import ScenarioError, decode_scenario
-from services.record.mcap_io import MANIFEST, STATS, read_metadata, read_records
+from services.record.mcap_io import MANIFEST, STATS, bus_messages, read_metadata, say_rejected
 
 
 def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[NDArray, NDArray, int, float]:
@@ -86,13 +87,13 @@ def poses_from_recording(path: Path, recover: bool = False, notes: list[str] | N
     per: dict[str, dict[float, tuple[float, float, float]]] = {}
     received: dict[str, dict[float, tuple[float, float, float]]] = {}
     sources: set[str] = set()
-    for r in read_records(path, recover=recover):
-        if not r.topic.endswith("/pose") or not r.schema.endswith("Pose"):
-            continue
-        d = r.data
-        sources.add(d.get("source", "sim"))
+    rejected: Counter[str] = Counter()
+    for r, _, d in bus_messages(path, rejected, recover=recover, kinds={"pose"}, progress="reading poses"):
+        sources.add(d["source"])
         per.setdefault(d["robot"], {})[float(d["t"])] = (d["x"], d["y"], d["theta"])
         received.setdefault(d["robot"], {})[r.log_time * 1e-9] = (d["x"], d["y"], d["theta"])
+    if notes is not None and (line := say_rejected(rejected)):
+        notes.append(line)
     if len(sources) > 1:
         # a mixed swarm: the simulator stamps its own clock, the tracker the wall clock; the recorder's
         # receive times are the one clock every pose shares

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import warnings
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,7 +34,7 @@ from agents.settings import AgentSettings
 from schemas.messages import Reading
 from services.config.scenario import Scenario, decode_scenario
 from services.offline.analysis import poses_at
-from services.record.mcap_io import MANIFEST, read_metadata, read_records
+from services.record.mcap_io import MANIFEST, bus_messages, read_metadata, say_rejected
 
 
 SHARED = "shared"  # the messages' own time stamps, shared by a robot's odometry, readings and pose (the simulator's)
@@ -75,7 +76,7 @@ class Recording:
     cmd: dict[str, dict[int, tuple[float, float]]]  # per robot: tick -> (u, omega)
     pose: dict[str, dict[float, tuple[float, float, float]]]  # per robot: t -> pose
     scenario: Scenario
-    invalid: int = 0  # recorded readings that are not valid readings today (a foreign or older file): skipped
+    invalid: int = 0  # recorded messages that are not valid messages today (mcap_io.bus_messages): left out
     # the same messages with their receive times (log_time [ns]), sorted by receive time
     odom_rx: dict[str, list[tuple[int, dict]]] = field(default_factory=dict)
     obs_rx: dict[str, list[tuple[int, list[Reading]]]] = field(default_factory=dict)
@@ -83,6 +84,7 @@ class Recording:
     pose_rx: dict[str, dict[int, tuple[float, float, float]]] = field(default_factory=dict)
     sources: set[str] = field(default_factory=set)  # the poses' sources ("sim", "tracker", "replay")
     timeline: Timeline | None = None
+    rejected: Counter[str] = field(default_factory=Counter)  # why they were left out, by reason
 
 
 def load_recording(path: Path, time_base: str | None = None) -> Recording:
@@ -99,19 +101,15 @@ def load_recording(path: Path, time_base: str | None = None) -> Recording:
     cmd_rx: dict[str, list[tuple[int, float, float]]] = {}
     pose_rx: dict[str, dict[int, tuple[float, float, float]]] = {}
     sources: set[str] = set()
-    invalid = 0
-    for r in read_records(path):
-        d = r.data
+    rejected: Counter[str] = Counter()
+    for r, _, d in bus_messages(path, rejected, kinds={"odom", "obs", "cmd_vel", "pose"}, progress="reading"):
         if r.schema == "swarm.Odometry":
             odom.setdefault(d["robot"], []).append(d)
             odom_rx.setdefault(d["robot"], []).append((r.log_time, d))
         elif r.schema == "swarm.RangeBearing":
             readings = []
-            for x in d.get("readings", []):
-                try:
-                    readings.append(msgspec.convert(x, Reading))
-                except msgspec.ValidationError:
-                    invalid += 1
+            for x in d["readings"]:
+                readings.append(msgspec.convert(x, Reading))
             obs.setdefault(d["robot"], {}).setdefault(float(d["t"]), []).extend(readings)
             obs_rx.setdefault(d["robot"], []).append((r.log_time, readings))
         elif r.schema == "swarm.Twist":
@@ -121,7 +119,8 @@ def load_recording(path: Path, time_base: str | None = None) -> Recording:
         elif r.schema == "swarm.Pose":
             pose.setdefault(d["robot"], {})[float(d["t"])] = (d["x"], d["y"], d["theta"])
             pose_rx.setdefault(d["robot"], {})[r.log_time] = (d["x"], d["y"], d["theta"])
-            sources.add(d.get("source", "sim"))
+            sources.add(d["source"])
+    invalid = sum(rejected.values())
     if not odom:
         raise ValueError(f"{path}: no odometry recorded, nothing to filter")
     text = read_metadata(path).get(MANIFEST, {}).get("scenario_toml")
@@ -132,7 +131,7 @@ def load_recording(path: Path, time_base: str | None = None) -> Recording:
     for rx in (odom_rx, obs_rx, cmd_rx):
         for w in rx.values():
             w.sort(key=lambda m: m[0])  # stable: file order among equal receive times
-    rec = Recording(robots, odom, obs, cmd, pose, scn, invalid, odom_rx, obs_rx, cmd_rx, pose_rx, sources)
+    rec = Recording(robots, odom, obs, cmd, pose, scn, invalid, odom_rx, obs_rx, cmd_rx, pose_rx, sources, rejected=rejected)
     if time_base is None:
         time_base, reason = choose_time_base(rec)
     elif time_base in TIME_BASES:
@@ -367,7 +366,7 @@ def refilter(path: Path, controllers: list[str], particles: list[int], out: Path
             rows.append(row)
             w.writerow([row[0]] + [f"{x:.6f}" for x in row[1:]])
     plot_refilter({v.name: (v.times, v.error, v.du) for v in variants}, out / "refilter.png", title=f"{path.name}: the same readings through other filters")
-    skipped = f" ({rec.invalid} invalid readings skipped)" if rec.invalid else ""
+    skipped = f" ({say_rejected(rec.rejected)})" if rec.invalid else ""
     tl, v0 = rec.timeline, variants[0]
     total = sum(v0.steps.values())
     if tl.base == SHARED:

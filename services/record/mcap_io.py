@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,13 +43,24 @@ def to_ns(seconds: float) -> int:
     return max(0, int(round(seconds * 1e9)))
 
 
+NOT_JSON = object()  # the data of a message whose bytes are not JSON: yielded as such, for its reader to count
+
+
+def _json(data: bytes) -> Any:
+    try:
+        return json.loads(data)
+    except ValueError:  # UnicodeDecodeError too: a message, not the file, is broken
+        return NOT_JSON
+
+
 class JsonDecoderFactory(DecoderFactory):
-    """The mcap package ships no JSON decoder: ``json`` message encoding -> Python objects."""
+    """The mcap package ships no JSON decoder: ``json`` message encoding -> Python objects (``NOT_JSON`` for a
+    message that is not JSON: one bad message is not an unreadable file)."""
 
     def decoder_for(self, message_encoding: str, schema: Schema | None):
         if message_encoding != "json":
             return None
-        return lambda data: json.loads(data)
+        return _json
 
 
 @dataclass
@@ -59,6 +71,7 @@ class Record:
     publish_time: int
     sequence: int
     data: Any
+    channel: int = 0  # the channel's id (two channels may carry one topic)
 
 
 def complete_records(f: BinaryIO) -> Iterator[object]:
@@ -125,7 +138,7 @@ def read_records(path: str | Path, topics: Iterable[str] | None = None, recover:
         reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
         try:
             for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted) if wanted else None):
-                yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded)
+                yield Record(channel.topic, schema.name if schema else "", message.log_time, message.publish_time, message.sequence, decoded, channel.id)
         except RecordingError:
             raise
         except Exception as exc:  # a corrupt chunk: McapError, zstd's or struct's errors, a bad record
@@ -144,12 +157,78 @@ def _stream(f: BinaryIO, wanted: set[str] | None) -> Iterator[Record]:
             channel = channels[rec.channel_id]
             if wanted is not None and channel.topic not in wanted:
                 continue
-            try:
-                data = json.loads(rec.data)
-            except ValueError:
-                continue
             schema = schemas.get(channel.schema_id)
-            yield Record(channel.topic, schema.name if schema else "", rec.log_time, rec.publish_time, rec.sequence, data)
+            yield Record(channel.topic, schema.name if schema else "", rec.log_time, rec.publish_time, rec.sequence, _json(rec.data), channel.id)
+
+
+KINDS_BY_SCHEMA = {f"swarm.{t.__name__}": k for k, t in MESSAGE_TYPES.items()}
+PROGRESS_FROM = 200_000  # messages: a recording this long shows a progress bar while it is read (on a terminal)
+
+
+def bus_messages(path: str | Path, rejected: Counter[str], recover: bool = False, kinds: Iterable[str] | None = None,
+                 progress: str | None = None) -> Iterator[tuple[Record, str, dict[str, Any]]]:  # fmt: skip
+    """The recording's bus messages that are messages today: (record, kind, its fields, validated and complete).
+
+    Counted in ``rejected`` by reason and left out: ``not-json``; ``invalid`` (the message type refuses it: a pose
+    without ``x``, ``robot`` a list, a JSON array, ``x`` null); ``robot-mismatch`` (a ``robot`` that contradicts
+    its topic); ``duplicate`` (the same message again on a second channel of one topic). Channels that are not
+    bus messages (``/tf``, a foreign schema) are not read. ``kinds``: only these (e.g. ``{"pose"}``); ``progress``:
+    a label for the progress bar of a long recording."""
+    import msgspec
+    from tqdm import tqdm
+
+    from schemas.keys import Keys
+
+    wanted = set(kinds) if kinds is not None else None
+    total, twice = None, set()
+    if not recover:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is not None:
+            total = summary.statistics.message_count if summary.statistics else None
+            per_topic: dict[str, int] = {}
+            for c in summary.channels.values():
+                per_topic[c.topic] = per_topic.get(c.topic, 0) + 1
+            twice = {t for t, n in per_topic.items() if n > 1}
+    seen: dict[str, set[tuple[int, int]]] = {t: set() for t in twice}
+    robot_of: dict[str, str | None] = {}
+    records = read_records(path, recover=recover)
+    bar = tqdm(records, total=total, desc=progress, unit="msg", disable=None if (progress and (total or 0) >= PROGRESS_FROM) else True)
+    for r in bar:
+        kind = KINDS_BY_SCHEMA.get(r.schema)
+        if kind is None or (wanted is not None and kind not in wanted):
+            continue
+        if r.data is NOT_JSON:
+            rejected["not-json"] += 1
+            continue
+        try:
+            msg = msgspec.convert(r.data, MESSAGE_TYPES[kind])
+        except (msgspec.ValidationError, ValueError, TypeError):
+            rejected["invalid"] += 1
+            continue
+        if r.topic not in robot_of:
+            parts = r.topic.split("/")
+            try:
+                robot_of[r.topic] = Keys(parts[1]).parse(r.topic)[0] if len(parts) > 2 else None
+            except ValueError:
+                robot_of[r.topic] = None
+        if getattr(msg, "robot", None) is not None and robot_of[r.topic] is not None and msg.robot != robot_of[r.topic]:
+            rejected["robot-mismatch"] += 1
+            continue
+        if r.topic in seen:
+            key = (r.sequence, r.publish_time)
+            if key in seen[r.topic]:
+                rejected["duplicate"] += 1
+                continue
+            seen[r.topic].add(key)
+        yield r, kind, msgspec.to_builtins(msg)
+
+
+def say_rejected(rejected: Counter[str]) -> str | None:
+    """One line for what :func:`bus_messages` left out, or None."""
+    if not rejected:
+        return None
+    return f"left out {sum(rejected.values())} recorded messages: " + ", ".join(f"{n} {why}" for why, n in sorted(rejected.items()))
 
 
 def topics(path: str | Path) -> list[str]:
