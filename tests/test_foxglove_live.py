@@ -300,3 +300,30 @@ def test_swarm_view_foxglove_serves_the_live_swarm(procs) -> None:  # type: igno
         tf = json.loads(client.on("/tf")[-1])["transforms"][0]
         assert tf["translation"]["x"] == pytest.approx(0.25) and tf["translation"]["y"] == pytest.approx(-0.5)
         assert yaw(tf["rotation"]) == pytest.approx(0.3, abs=1e-9)
+
+
+def test_a_subscribe_to_unknown_channels_logs_a_count_not_a_flood(procs, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Found by a hostile operator: the Foxglove SDK logs one ERROR line per unknown channel id of a subscribe (9 800
+    lines from two messages). Now the repeats collapse (services.config.runtime.RepeatFilter): the first line, then
+    one that counts the rest, so nothing is dropped unsaid."""
+    import re
+    import sys
+    import time
+
+    from services.config.runtime import free_tcp_port
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs.start([sys.executable, "-m", "services.cli", "router", "--listen", endpoint]).wait_for_line("listening", timeout=30)
+    view = procs.start([sys.executable, "-m", "services.cli", "view", "--connect", endpoint, "--swarm", "fx", "--http", "127.0.0.1:0",
+                        "--foxglove", "--foxglove-port", "0"])  # fmt: skip
+    url = view.wait_for_line("Foxglove on ws://", timeout=60).split("Foxglove on ", 1)[1].split()[0]
+    sent = 4900
+    with websockets_sync.connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10, max_size=None) as ws:
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": 100000 + i} for i in range(sent)]}))
+        time.sleep(2.0)  # the server's pace: it answers nothing to a subscribe
+    view.send_signal(2)
+    assert view.wait(timeout=30) == 0, view.output()
+    lines = [ln for ln in view.output().splitlines() if "unknown channel" in ln]
+    print("\n" + "\n".join(lines))
+    held = sum(int(m.group(1)) for ln in lines if (m := re.search(r"(\d+) more log lines like", ln)))
+    assert len(lines) <= 4 and held + sum(1 for ln in lines if "more log lines" not in ln) == sent, lines

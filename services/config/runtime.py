@@ -12,14 +12,17 @@ Exit statuses of every command (the README's table):
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import logging
 import os
 import queue
+import re
 import signal
 import socket
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -36,8 +39,54 @@ PARENT_FD_ENV = "SWARM_PARENT_FD"  # a launcher's children find the read end of 
 log = logging.getLogger("swarm")
 
 
+class RepeatFilter(logging.Filter):
+    """Third-party log lines repeated in a flood (the Foxglove SDK logs one ERROR per unknown channel id of a
+    subscribe: 9 800 lines from two messages) collapse: of the records of one logger, level and shape (the message
+    with its numbers blanked), the first passes, the rest within ``every`` seconds are counted, and the next one to
+    pass (or the process's exit) says how many were held back. Our own loggers (``swarm.*``) rate-limit themselves
+    and are not touched: their lines differ by robot names a shape would blank."""
+
+    SHAPE = re.compile(r"\d+")
+
+    def __init__(self, prefixes: tuple[str, ...] = ("foxglove",), every: float = 5.0) -> None:
+        super().__init__()
+        self.prefixes, self.every = prefixes, every
+        self._seen: dict[tuple[str, int, str], list[float | int]] = {}  # shape -> [passed at, held back since]
+        self._lock = threading.Lock()
+        atexit.register(self.flush)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not record.name.startswith(self.prefixes):
+            return True
+        key = (record.name, record.levelno, self.SHAPE.sub("#", record.getMessage()))
+        now = time.monotonic()
+        with self._lock:
+            st = self._seen.get(key)
+            if st is not None and now - st[0] < self.every:
+                st[1] += 1
+                return False
+            held = int(st[1]) if st is not None else 0
+            self._seen[key] = [now, 0]
+        if held:
+            record.msg, record.args = f"{record.getMessage()} (and {held} more like it held back in the last {self.every:g} s)", None
+        return True
+
+    def flush(self) -> None:
+        """Say what is still held back (at exit: nothing is dropped without a count)."""
+        with self._lock:
+            pending = [(k, int(st[1])) for k, st in self._seen.items() if st[1]]
+            for k, _ in pending:
+                self._seen[k][1] = 0
+        for (name, level, shape), n in pending:
+            logging.getLogger(name).log(level, "%d more log lines like %r were held back", n, shape)
+
+
 def setup_logging(level: str = "info") -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    repeats = RepeatFilter()
+    for handler in logging.getLogger().handlers:
+        if not any(isinstance(f, RepeatFilter) for f in handler.filters):
+            handler.addFilter(repeats)
 
 
 SIGNAL_POLL = 0.2  # [s] how often a wait that a signal must end looks again
