@@ -260,7 +260,10 @@ def test_an_agent_killed_stops_its_robot_and_its_restarted_container_rejoins(pro
 @pytest.mark.parametrize("router", ["swarm", "zenohd"])
 def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, tmp_path: Path, capsys, router: str) -> None:
     """Two Docker networks, a linked router on each (swarm router, or zenohd), agents split (r1, r3 behind the
-    second router); the second router is cut off the routers' link for 5 s, in real time."""
+    second router); the second router is cut off the routers' link for 5 s, in real time. The swarm rides through
+    and converges, and the run says what the cut cost: r1's and r3's deadman onsets and lengths in the simulator's
+    log, and, their robots held for more than 5 % of the robot-steps, `run INCOMPLETE` with the share (exit 1; once
+    it said `run complete`, exit 0, whatever the cut)."""
     if router == "zenohd":
         request.getfixturevalue("zenohd_image")
     p = project("--robots", "4", "--hosts", "2", "--realtime", "--record", "--duration", "30", "--router", router)
@@ -277,7 +280,13 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     out = docker("network", "connect", link, router1)
     assert out.returncode == 0, out.stderr
     rc = p.wait(400)
-    assert rc == 0, p.text()[-6000:]
+    text = p.text()
+    assert rc == 1, text[-6000:]
+    share = re.search(r"run INCOMPLETE: robots held by the deadman \(no fresh twist\) for ([\d.]+) % of their steps \(at most 5 %\)", text)
+    assert share and 5.0 < float(share.group(1)) < 15.0, text[-6000:]  # two robots of four, about 5 s of 30
+    for robot in ("r1", "r3"):
+        assert re.search(rf"{robot}: no twist for [\d.]+ s at step \d+: stopped \(deadman\)", text), text[-6000:]
+        assert re.search(rf"{robot}: twists again at step \d+, after [\d.]+ s in deadman", text), text[-6000:]
     path = p.dir / "recordings" / "run.mcap"
     twists: dict[str, list[float]] = {}
     for r in read_records(path):
@@ -294,7 +303,7 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     assert rmse[-1, 1] < 0.3, f"final RMSE {rmse[-1, 1]:.2f} m"
     with capsys.disabled():
         print(f"\n{router} routers, two hosts cut apart for {healed - cut:.1f} s: twists from the far host back {back - healed:.1f} s after the heal; "
-              f"RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m")
+              f"RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m; robots held by the deadman {share.group(1)} % of their steps")
 
 
 @pytest.mark.parametrize("author", ["root", "user"])
