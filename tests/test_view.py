@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import wait_for
 import zenoh
 
 from schemas.codec import CODECS, Rejections
@@ -385,7 +386,13 @@ def test_the_page_in_chromium_against_a_live_realtime_sim(procs, tmp_path: Path)
             view = page.evaluate("() => window.swarmView")
             assert [r["name"] for r in view["robots"]] == ["r0", "r1", "r2", "r3"] and {r["source"] for r in view["robots"]} == {"sim"}
             assert {(p["robot"], p["role"]) for p in view["procs"] if p["alive"]} >= {("r0", "agent"), ("r1", "agent"), ("r2", "agent"), ("r3", "agent"), ("world", "simulator")}
-            # drawn where the bus says: the pose of the same time stamp, and the canvas point maps back to it
+            # drawn where the bus says: the pose of the same time stamp, and the canvas point maps back to it. The run
+            # started before this test's subscriber: compare from a stamp it heard for every robot onwards (once the
+            # page drew an earlier pose than the test's first, and the lookup failed: KeyError 1.024)
+            wait_for(lambda: len(bus) == 4, 30.0, "the test's own subscriber hearing every robot's pose")
+            with lock:
+                heard_from = max(min(v) for v in bus.values())
+            page.wait_for_function(f"() => window.swarmView.robots.every(r => r.t > {heard_from})", timeout=30_000)
             for _ in range(5):
                 view = page.evaluate("() => window.swarmView")
                 tf = view["transform"]
