@@ -48,7 +48,6 @@ import argparse
 import os
 import platform
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -65,7 +64,7 @@ import msgspec
 import numpy as np
 
 from services.config.lab import Lab, encode_lab, load_lab
-from services.config.runtime import free_tcp_port
+from services.config.runtime import free_port_run, free_tcp_port
 from services.config.settings import convert
 from services.real.fakes.lab import FakeLab, FakeLabSettings
 
@@ -96,25 +95,6 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown CPU"
-
-
-def free_port_run(n: int) -> int:
-    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (a lab's Khepera endpoints are consecutive)."""
-    for _ in range(50):
-        base = free_tcp_port()
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free ports")
 
 
 def session_members(sid: int) -> list[int]:

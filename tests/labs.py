@@ -2,34 +2,14 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import msgspec
 
 from services.config.lab import Lab, encode_lab, load_lab
-from services.config.runtime import free_tcp_port
+from services.config.runtime import free_port_run, free_tcp_port  # noqa: F401  (free_port_run: the tests import it from here)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "deploy" / "labs" / "mixed-2real-2sim.toml"
-
-
-def free_port_run(n: int) -> int:
-    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (a lab's Khepera endpoints are consecutive)."""
-    for _ in range(50):
-        base = free_tcp_port()
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no run of free ports")
 
 
 def example_lab(swistrack_port: int | None = None, khepera_base: int | None = None, **changes: object) -> Lab:

@@ -185,6 +185,16 @@ class Rig:
         self.pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=self.seq, u=u, omega=omega)))
         self.seq += 1
 
+    def start_at_full_speed(self):  # type: ignore[no-untyped-def]
+        """``swarm gateway`` started (--max-accel 20) and driven until the robot is at full speed; the process."""
+        gw = self.start("--max-accel", "20")
+        wait_for(lambda: len(self.applied()) >= 1, 30.0, "the gateway's first command")
+        t_end = time.monotonic() + 10.0
+        while self.fake.speeds[0] < 0.9 * FULL:
+            assert time.monotonic() < t_end, f"the robot never reached full speed: {self.fake.speeds}\n{gw.output()}"
+            self.drive_for(0.1, 0.3)
+        return gw
+
     def drive_for(self, seconds: float, u: float) -> None:
         """An agent's twists at 20 Hz for ``seconds``: the input the gateway drives from (its pace, not a synchronisation)."""
         t_end = time.monotonic() + seconds
@@ -239,12 +249,7 @@ def test_encoder_failures_never_widen_an_acceleration_step(rig: Rig, fault: str)
 def test_every_stop_signal_leaves_the_wheels_at_zero(rig: Rig, sig: signal.Signals) -> None:
     """SIGHUP (what a dropped SSH session sends) once ended a driving gateway with status -1 and the robot's last
     command D,43203,43203 left running; now it stops as SIGINT does: zero speeds, exit 0."""
-    gw = rig.start("--max-accel", "20")
-    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
-    t_end = time.monotonic() + 10.0
-    while rig.fake.speeds[0] < 0.9 * FULL:
-        assert time.monotonic() < t_end, f"the robot never reached full speed: {rig.fake.speeds}\n{gw.output()}"
-        rig.drive_for(0.1, 0.3)
+    gw = rig.start_at_full_speed()
     t_sig = time.monotonic()
     gw.send_signal(sig)
     rc = gw.wait(timeout=10)
@@ -260,12 +265,7 @@ def test_a_killed_gateway_leaves_its_robot_driving_until_stop_wheels_zeroes_it(r
     """A gateway SIGKILLed runs no exit: the robot keeps its last speeds (a Khepera III has no deadman of its own;
     measured with bench/estop.py, 5 of 5 still driving after the lab had ended). stop_wheels, what swarm lab now
     calls when a gateway dies, connects to the robot's line and sends zero speeds; read from the robot itself."""
-    gw = rig.start("--max-accel", "20")
-    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
-    t_end = time.monotonic() + 10.0
-    while rig.fake.speeds[0] < 0.9 * FULL:
-        assert time.monotonic() < t_end, f"the robot never reached full speed: {rig.fake.speeds}\n{gw.output()}"
-        rig.drive_for(0.1, 0.3)
+    gw = rig.start_at_full_speed()
     gw.kill()
     gw.wait(timeout=10)
     time.sleep(1.0)  # ten times the deadman's look, twice the cmd_timeout: nothing on the robot's side stops it

@@ -155,6 +155,25 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def free_port_run(n: int) -> int:
+    """The first of ``n`` consecutive free TCP ports on 127.0.0.1 (a lab's Khepera endpoints are consecutive)."""
+    for _ in range(50):
+        base = free_tcp_port()
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", base + i))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no run of free ports")
+
+
 def wait_until_stopped(stop: threading.Event, poll: float = SIGNAL_POLL) -> None:
     """Block until ``stop`` is set, waking every ``poll`` seconds so that a signal's handler gets to run."""
     while not stop.wait(poll):
