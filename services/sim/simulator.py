@@ -318,7 +318,7 @@ class Simulator:
             poses[: done + 1],
             dict(self.stats),
             self.rejections.by_reason(),
-            list(self.dropped),
+            sorted(self.dropped, key=self.index.__getitem__),  # in the swarm's order, not the order they happened to leave in
             time.monotonic() - t_start,
             list(self.latency),
             steps,
