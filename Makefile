@@ -34,7 +34,7 @@ chromium:
 # the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
 # container images are built by the tests that use them (make image, make zenohd-image: cached layers)
 test: $(STAMP) mcap-check zenohd chromium
-	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q
+	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q --durations=25
 
 # the edit loop: every test but those marked slow, docker, browser or realtime (pyproject.toml says what each
 # means); `make test` above, what CI runs, still runs them all

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import add_log_level, check_view, positive_float
+from .common import add_log_level, check_view, nonneg_int, positive_float
 
 NAME = "lab"
 HELP = "run a real or mixed swarm from a lab file (tracker, gateways, simulator, sensing, agents); --fake for a dry run"
@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-timeout", type=positive_float, default=60.0, help="longest wait for every robot's first pose [s] (default 60)")
     p.add_argument("--view", nargs="?", const="127.0.0.1:8080", metavar="HOST:PORT",
                    help="serve the live viewer (swarm view) beside the lab and print its URL (default 127.0.0.1:8080)")  # fmt: skip
+    p.add_argument("--restart", type=nonneg_int, default=0, metavar="N",
+                   help="start a process that exits during the run again (after 1 s), up to N times each; a gateway's robot is sent "
+                        "zero speeds first. Default 0: a process that exits ends the run. Restarts are faults: the run ends INCOMPLETE")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--process-log-level", default="info", choices=("debug", "info", "warning", "error"), help="of the lab's processes' log files (default info)")
     add_log_level(p, "warning")
@@ -62,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         start_timeout=args.start_timeout,
         view=args.view,
+        restart=args.restart,
     )
     try:
         check_settings(settings)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import CLIError, add_log_level, add_swarm_argument, key_expression, positive_float
+from .common import CLIError, add_log_level, add_swarm_argument, help_default, key_expression, positive_float
 
 NAME = "record"
 HELP = "record the swarm's keys into MCAP (JSON + JSON Schema; Foxglove and the mcap CLI read it)"
@@ -17,7 +17,9 @@ DESCRIPTION = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from services.config.settings import default
     from services.config.zenoh_config import add_zenoh_arguments
+    from services.record.recorder import RecorderSettings
 
     p.add_argument("out", nargs="?", metavar="OUT.mcap")
     p.add_argument("--key", type=key_expression, action="append", default=[], metavar="EXPR", help="key expression to record (repeatable; default swarm/<swarm>/**)")
@@ -25,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split-size", type=positive_float, metavar="MB", help="start a new file after this many megabytes")
     p.add_argument("--split-duration", type=positive_float, metavar="S", help="start a new file after this many seconds")
     p.add_argument("--chunk-seconds", type=positive_float, default=1.0, help="close a chunk at least this often (default 1 s)")
+    p.add_argument("--status-every", type=positive_float, default=default(RecorderSettings, "status_every"), metavar="S",
+                   help=f"log a status line (messages, backlog, bytes) every S seconds {help_default(RecorderSettings, 'status_every')}")  # fmt: skip
     p.add_argument("--recover", nargs=2, metavar=("BROKEN", "FIXED"), help="rewrite the readable part of a broken file")
     add_log_level(p, "info")
     add_zenoh_arguments(p)
@@ -59,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         split_size=int(args.split_size * 1e6) if args.split_size else None,
         split_duration=args.split_duration,
         chunk_seconds=args.chunk_seconds,
+        status_every=args.status_every,
     )
     if existing := existing_series(settings):
         raise CLIError(f"{args.out}: {len(existing)} file(s) of a split recording by that name exist already ({existing[0]}"

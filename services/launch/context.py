@@ -63,37 +63,55 @@ class ChildProcesses:
 
     def __init__(self, commands: dict[str, list[str]], output: Callable[[str], IO] | None = None, what: str = "agent process") -> None:
         self.what = what
-        # the lifeline: the children hold its read end; this process alone holds the write end
-        read_end, self._lifeline = lifeline()
-        env = dict(os.environ)
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        env[PARENT_FD_ENV] = str(read_end)
+        self.commands = dict(commands)
+        self._output = output
+        # the lifeline: the children hold its read end; this process alone holds the write end (and keeps a read end
+        # for the children it restarts: a read end here does not keep the lifeline open, the write end does)
+        self._read_end, self._lifeline = lifeline()
+        self._env = dict(os.environ)
+        self._env.setdefault("PYTHONUNBUFFERED", "1")
+        self._env[PARENT_FD_ENV] = str(self._read_end)
         self.procs: list[subprocess.Popen] = []
         self.names: dict[int, str] = {}
         self.all_exited = threading.Event()
         self._ending = threading.Event()  # set once the run is over: exits are expected from then on
         try:
-            for name, cmd in commands.items():
-                out: IO | None = output(name) if output else None
-                proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out, pass_fds=(read_end,))
-                self.procs.append(proc)
-                self.names[proc.pid] = name
+            for name in self.commands:
+                self._spawn(name)
         except BaseException:
             self.terminate(own_exit=0.0)
-            os.close(self._lifeline)
-            self._lifeline = None
+            self._close_lifeline()
             raise
-        finally:
-            os.close(read_end)
+
+    def _spawn(self, name: str) -> subprocess.Popen:
+        out: IO | None = self._output(name) if self._output else None
+        proc = subprocess.Popen(self.commands[name], env=self._env, stdin=subprocess.DEVNULL, stdout=out, stderr=out, pass_fds=(self._read_end,))
+        self.procs.append(proc)
+        self.names[proc.pid] = name
+        return proc
+
+    def restart(self, name: str) -> subprocess.Popen:
+        """Start child ``name`` again with its command line (it has exited: its old process is forgotten)."""
+        old = [p for p in self.procs if self.names[p.pid] == name]
+        if any(p.poll() is None for p in old):
+            raise RuntimeError(f"{self.what} {name} is still running")
+        for p in old:
+            self.procs.remove(p)
+            del self.names[p.pid]
+        return self._spawn(name)
+
+    def _close_lifeline(self) -> None:
+        for fd in (self._read_end, self._lifeline):
+            if fd is not None:
+                os.close(fd)
+        self._read_end = self._lifeline = None  # type: ignore[assignment]
 
     def __enter__(self) -> "ChildProcesses":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.terminate()
-        if self._lifeline is not None:
-            os.close(self._lifeline)
-            self._lifeline = None
+        self._close_lifeline()
 
     def exited(self) -> list[tuple[str, int]]:
         """(name, status) of every child that has exited."""

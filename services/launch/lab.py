@@ -44,6 +44,7 @@ from services.launch.context import ChildProcesses, RunContext, check_run, cli, 
 
 log = logging.getLogger("swarm.lab")
 READY_TIMEOUT = 30.0  # [s] for the fake lab to listen
+RESTART_AFTER = 1.0  # [s] from a process's exit to its restart (--restart): a process failing at start cannot spin
 
 
 @dataclass
@@ -59,6 +60,7 @@ class LabSettings:
     start_timeout: float = 60.0  # [s] for every robot's first pose
     status_every: float = default(AgentSettings, "status_every")  # [s] of the agents' status lines (the services': the lab file's)
     view: str | None = None  # swarm lab --view HOST:PORT: the browser viewer (services/view) on the lab's session
+    restart: int = 0  # a process that exits during the run is started again, up to this many times (0: its exit ends the run)
 
 
 @dataclass
@@ -77,6 +79,7 @@ class LabResult:
     rejected_poses: int = 0
     wheels_zeroed: list[str] = field(default_factory=list)  # robots whose gateway died: the launcher sent zero speeds itself
     not_stopped: list[str] = field(default_factory=list)  # ... and those whose serial line did not acknowledge them
+    restarts: dict[str, list[str]] = field(default_factory=dict)  # process -> how each of its exits went (--restart)
 
     @property
     def rmse(self) -> np.ndarray:
@@ -88,10 +91,12 @@ class LabResult:
             out.append(f"never seen: {', '.join(self.unseen)}")
         if self.failed:
             out.append("exited during the run: " + "; ".join(self.failed))
+        if self.restarts:  # a restart is a fault survived, not a fault undone: the run says so
+            out.append("restarted during the run: " + "; ".join(f"{n} {len(v)}x ({', '.join(v)})" for n, v in sorted(self.restarts.items())))
         if self.recording_failed:
             out.append("the recording failed")
         if self.wheels_zeroed:
-            out.append(f"wheels zeroed by swarm lab after their gateway died: {', '.join(self.wheels_zeroed)}")
+            out.append(f"wheels zeroed by swarm lab after their gateway died: {', '.join(sorted(set(self.wheels_zeroed)))}")
         if self.not_stopped:
             out.append(f"NOT STOPPED (their gateway died and their serial line did not acknowledge zero speeds; stop them by hand): "
                        f"{', '.join(self.not_stopped)}")  # fmt: skip
@@ -257,8 +262,16 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
         if s.view is not None:  # swarm lab --view: the viewer beside the lab, its URL printed; stopped with the run
             run.view(lab.swarm, s.view)
 
+        opened: set[str] = set()
+
         def output(name: str):  # type: ignore[no-untyped-def]
-            return run.enter(open(logs / f"{name}.log", "w"))
+            # a restarted process appends to its log: what the one before it said stays
+            f = run.enter(open(logs / f"{name}.log", "a" if name in opened else "w"))
+            if name in opened:
+                f.write(f"--- swarm lab: {name} restarted ---\n")
+                f.flush()
+            opened.add(name)
+            return f
 
         for what, cmds in commands(s, run, agents_file, sim_file):
             group = run.start(cmds, output, what=f"{what} process")
@@ -271,10 +284,21 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
         started = time.monotonic()
         t0: float | None = None
         next_report = started
+        pending: dict[str, tuple[ChildProcesses, float]] = {}  # --restart: process -> (its group, when it starts again)
         while not stop.is_set():
             now = time.monotonic()
             for g in groups:
                 for name, rc in g.exited():
+                    if name in pending:
+                        continue
+                    if len(result.restarts.get(name, [])) < s.restart:
+                        result.restarts.setdefault(name, []).append(f"status {rc} at {now - started:.1f} s")
+                        log.warning("%s %s exited during the run with status %d: restarting it in %.0f s (restart %d of %d); see %s",
+                                    g.what, name, rc, RESTART_AFTER, len(result.restarts[name]), s.restart, logs / f"{name}.log")  # fmt: skip
+                        if name in gateways:
+                            _stop_wheels(lab, gateways[name], rc, result)
+                        pending[name] = (g, now + RESTART_AFTER)
+                        continue
                     label = f"{name} (status {rc})"
                     if label not in result.failed:
                         result.failed.append(label)
@@ -283,6 +307,10 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                             _stop_wheels(lab, gateways[name], rc, result)
             if result.failed:
                 break
+            for name, (g, at) in list(pending.items()):
+                if now >= at:
+                    del pending[name]
+                    log.info("%s %s started again (pid %d)", g.what, name, g.restart(name).pid)
             latest = poses.latest()
             if t0 is None and latest is not None:
                 t0 = now

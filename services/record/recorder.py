@@ -55,6 +55,7 @@ class RecorderSettings:
     split_size: int | None = None  # bytes
     split_duration: float | None = None  # seconds
     foxglove: bool = True
+    status_every: float = 10.0  # [s] a status line: messages, backlog, bytes written (a long run's progress and health)
 
 
 def splitting(s: RecorderSettings) -> bool:
@@ -169,6 +170,8 @@ class Recorder:
         self.sink: McapSink | None = None
         self.overflow = 0
         self.error: str | None = None  # a write that failed (a full disk): the recording ended there
+        self.max_backlog = 0  # samples queued but not yet written, at most, since the start
+        self._window_backlog = 0  # ... since the last status line
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self.q.qsize() >= QUEUE_LIMIT:
@@ -186,10 +189,14 @@ class Recorder:
         self.ready.set()
         if on_ready is not None:
             on_ready()
+        next_status = time.monotonic() + self.s.status_every
         try:
             while not stop.is_set():
                 self._drain(sink, timeout=0.05)
                 sink.tick()
+                if time.monotonic() >= next_status:
+                    next_status += self.s.status_every
+                    log.info("%s", self.status(sink))
             # what is already on its way still counts
             deadline = time.monotonic() + drain_seconds
             while time.monotonic() < deadline:
@@ -224,7 +231,22 @@ class Recorder:
                       f"swarm record --recover {current} FIXED.mcap")  # fmt: skip
         log.error("%s", self.error)
 
+    def status(self, sink: McapSink) -> str:
+        """One line of the recorder's health: messages written, the backlog (samples received, not yet written: now
+        and its maximum since the last line), what is on disk, overflow and rejections. Resets the window's maximum."""
+        written = sum(st.messages for st in sink.total.values())
+        on_disk = sum(p.stat().st_size for p in sink.files if p.exists())
+        line = (f"recorder status: messages {written}, backlog {self.q.qsize()} (max {self._window_backlog} since the last status, "
+                f"{self.max_backlog} in all), bytes {on_disk}, files {len(sink.files)}, overflow {self.overflow}, "
+                f"rejected {self.rejections.total}")  # fmt: skip
+        self._window_backlog = 0
+        return line
+
     def _drain(self, sink: McapSink, timeout: float) -> None:
+        depth = self.q.qsize()
+        if depth > self._window_backlog:
+            self._window_backlog = depth
+            self.max_backlog = max(self.max_backlog, depth)
         try:
             item = self.q.get(timeout=timeout) if timeout > 0 else self.q.get_nowait()
         except queue.Empty:
@@ -263,4 +285,5 @@ def format_stats(sink: McapSink, rejections: Rejections) -> str:
 
 def format_report(rec: "Recorder", sink: McapSink) -> str:
     """The recorder's closing lines: the stats, and the failure with its way back when a write failed."""
-    return format_stats(sink, rec.rejections) + (f"\nRECORDING FAILED: {rec.error}" if rec.error else "")
+    backlog = f"\nbacklog at most {rec.max_backlog} samples waiting to be written (limit {QUEUE_LIMIT})"
+    return format_stats(sink, rec.rejections) + backlog + (f"\nRECORDING FAILED: {rec.error}" if rec.error else "")
