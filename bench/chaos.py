@@ -8,7 +8,7 @@ simulator, ``swarm sense`` and eight agents, each started again by the lab when 
 gateway and its robot sits a :class:`~services.real.fakes.proxy.CuttableLink` (the serial-to-TCP bridge).
 
 A seeded driver injects, every ``--mean-gap`` seconds on average (uniform 0.5x..1.5x; faults overlap when one
-outlasts the gap), one fault drawn at random:
+outlasts the gap), one fault drawn at random (a part, each as likely; then which one of it; then how):
 
 - a lab process (an agent, the simulator, the tracker, a gateway, ``swarm sense``): SIGKILL, SIGTERM (both:
   the lab starts it again after 1 s) or SIGSTOP for 1-4 s, then SIGCONT;
@@ -34,7 +34,8 @@ The last ``--tail`` seconds have no fault. Checked at the end (each a line of th
 - **the exit status says faults happened**: ``swarm lab`` exits 1, ``run INCOMPLETE`` with its restarts.
 
 Figures: faults injected by kind, recovered, time to recover (from the fault's end: its restart, SIGCONT or
-heal; to every affected key flowing again, heard live by this driver) p50 and max, processes left, wheel
+heal; to every affected key flowing again, heard live by this driver; for the recorder, from its successor's start to
+its first message written) p50 and max, processes left, wheel
 commands over the limit, messages lost by key kind (the recorder's sequence gaps and the holes between files).
 
     python bench/chaos.py [--minutes 5] [--seed 0] [--mean-gap 8] [--tail 60] [--out bench/results/chaos]
@@ -240,6 +241,8 @@ class Chaos:
         self.routers: list[subprocess.Popen] = []
         self.recorder: subprocess.Popen | None = None
         self.lock = threading.Lock()
+        self.recorder_restarts = 0  # recorders that ended on their own (one started while the router was down) and were started again
+        self._ending = threading.Event()
 
     # -- the driver's own processes -------------------------------------------------------------------------------
     def start_router(self) -> None:
@@ -255,6 +258,18 @@ class Chaos:
         self.recorder = p
         self.recordings.append((path, p, time.time(), None))
 
+    def supervise_recorder(self) -> None:
+        """As a service manager would: a recorder that ended on its own (a client session cannot open while the router
+        is down: exit 2) is started again after 1 s, until the run ends."""
+        while not self._ending.wait(1.0):
+            with self.lock:
+                if self._ending.is_set() or self.recorder is None or self.recorder.poll() is None:
+                    continue
+                path, p, started, _ = self.recordings[-1]
+                self.recordings[-1] = (path, p, started, time.time())
+                self.recorder_restarts += 1
+                self.start_recorder()
+
     def end_recorder(self, sig: int) -> None:
         assert self.recorder is not None
         self.recorder.send_signal(sig)
@@ -269,9 +284,10 @@ class Chaos:
     # -- faults ---------------------------------------------------------------------------------------------------
     def draw(self, lab: Lab) -> Fault:
         r = self.rng
-        targets = ([f"agent {n}" for n in lab.names()] + ["simulator", "tracker", "sense"] + [f"gateway {n}" for n in (x.name for x in lab.real())]
-                   + ["router", "recorder"] + [f"link {x.name}" for x in lab.real()])  # fmt: skip
-        target = r.choice(targets)
+        real = [x.name for x in lab.real()]
+        # a part first, then which one: eight agents do not make an agent's fault eight times as likely as the router's
+        part = r.choice(["agent", "simulator", "tracker", "sense", "gateway", "router", "recorder", "link"])
+        target = {"agent": f"agent {r.choice(lab.names())}", "gateway": f"gateway {r.choice(real)}", "link": f"link {r.choice(real)}"}.get(part, part)
         if target.startswith("link"):
             return Fault(target, "cut", r.uniform(1.0, 5.0))
         if target == "router":
@@ -366,6 +382,7 @@ class Chaos:
             sub = sess.declare_subscriber(f"swarm/{self.swarm}/**", heard.on_sample)
             try:
                 self.start_recorder()
+                threading.Thread(target=self.supervise_recorder, name="recorder-supervisor", daemon=True).start()
                 with open(self.work / "lab.out", "w") as out:
                     lab_proc = subprocess.Popen([*SWARM, "lab", str(self.work / "lab.toml"), "--connect", self.endpoint, "--restart", str(s.restart),
                                                  "--out", str(self.work / "lab"), "--quiet", "--log-level", "info"], stdout=out,
@@ -400,6 +417,7 @@ class Chaos:
                         lab_proc.kill()
                         lab_proc.wait()
                 time.sleep(2.0)  # every fault's timer has fired (none is longer than 5 s)
+                self._ending.set()
                 with self.lock:
                     if self.recorder is not None and self.recorder.poll() is None:
                         self.end_recorder(signal.SIGINT)
@@ -443,6 +461,8 @@ class Chaos:
         for f in injected:
             if f.end is not None:
                 f.recovered = self.recovered_at(f)
+        # first: a recorder's recovery is its successor's first message written (set there), not the bus's
+        lost, holes, visible_missing, read_msgs = self.recording_checks(injected)
         lab_out = (self.work / "lab.out").read_text(errors="replace")
         verdict = next((ln for ln in reversed(lab_out.splitlines()) if ln.startswith("run ")), "no verdict")
         # faults by kind
@@ -470,9 +490,11 @@ class Chaos:
         if after_deadman:
             failures.append(f"{after_deadman} wheel commands after a deadman")
         # the recording
-        lost, holes, visible_missing, read_msgs = self.recording_checks(injected)
-        lines.append(f"recording: {len(self.recordings)} files, {read_msgs} messages read back; holes between files {holes}")
+        lines.append(f"recording: {len(self.recordings)} recorders, {read_msgs} messages read back; holes between files {holes}; "
+                     f"recorders that ended on their own and were started again {self.recorder_restarts}")  # fmt: skip
         lines.append("messages lost by key kind (the recorder's sequence gaps): " + ", ".join(f"{k} {v}" for k, v in sorted(lost.items())))
+        lines.append("messages sent while no recorder ran (the holes between files), by key kind: "
+                     + (", ".join(f"{k} {v}" for k, v in sorted(self.in_holes.items())) or "none"))  # fmt: skip
         if visible_missing:
             failures.append("faults with no gap in the recording: " + ", ".join(visible_missing))
         # the counters
@@ -540,6 +562,8 @@ class Chaos:
         from services.record.mcap_io import RecordingError, read_metadata, read_records
 
         lost: Counter[str] = Counter()
+        in_holes: Counter[str] = Counter()  # messages sent while no recorder ran: the sequence jump from one file to the next
+        last_seq: dict[str, int] = {}
         times: dict[str, list[float]] = defaultdict(list)
         n = 0
         spans = []
@@ -552,18 +576,29 @@ class Chaos:
                 print(f"  {path.name}: {exc}")
                 continue
             n += len(recs)
+            first: dict[str, int] = {}
             for r in recs:
                 times[r.topic].append(r.log_time / 1e9)
+                first.setdefault(r.topic, r.sequence)
+            for topic, seq in first.items():
+                if topic in last_seq and seq > last_seq[topic] + 1:  # a publisher that restarted meanwhile counts from 0: no jump
+                    in_holes[topic.rsplit("/", 1)[-1]] += seq - last_seq[topic] - 1
+            for r in recs:
+                last_seq[r.topic] = r.sequence
             stats = meta.get("recorder-stats", {})
             for topic, v in stats.items():
                 lost[topic.rsplit("/", 1)[-1]] += json.loads(v)["gaps"]
             if recs:
                 spans.append((min(r.log_time for r in recs) / 1e9, max(r.log_time for r in recs) / 1e9))
+            else:
+                spans.append((math.inf, -math.inf))
         holes = sum(1 for (_, e), (b, _) in zip(spans, spans[1:]) if b - e > GAP)
         missing = []
         for f in injected:
             if f.target == "recorder":
                 ok = any(e <= f.wall + 0.5 and b >= f.wall for (_, e), (b, _) in zip(spans, spans[1:]))
+                after = [b for b, _ in spans if b > f.wall]  # the next recorder's first message: the recording is back
+                f.recovered = None if not after or f.end is None else f.at + (min(after) - f.wall)
             else:
                 end_wall = f.wall + ((f.end or f.at) - f.at)
                 ok = False
@@ -579,6 +614,7 @@ class Chaos:
                     ok = True  # an agent stopped with SIGTERM sends its zero twist on the way out: its gap is the restart's
             if not ok:
                 missing.append(f"{f.label} at {f.at - self.t0:.1f} s")
+        self.in_holes = in_holes
         return lost, holes, missing, n
 
     def counter_checks(self, injected: list[Fault], lab_out: str) -> tuple[list[str], list[str]]:
@@ -595,8 +631,11 @@ class Chaos:
         for robot, (cuts, conns, refused) in self.link_stats.items():
             log = (self.work / "lab" / "logs" / f"gateway-{robot}.log")
             text = log.read_text(errors="replace") if log.exists() else ""
-            lost = sum(int(x) for x in re.findall(r"'links_lost': (\d+)", "\n".join(ln for ln in text.splitlines() if "gateway final" in ln)))
+            # per incarnation (the lab appends a restarted process's log), the last count it logged (status or final line)
+            lost = sum(max((int(x) for x in re.findall(r"'links_lost': (\d+)", part)), default=0) for part in text.split("--- swarm lab:"))
             lines.append(f"link {robot}: cut {cuts}x, {conns} connections, {refused} refused; the gateways' final counters: links_lost {lost}")
+            if cuts and not lost:
+                failures.append(f"link {robot} cut {cuts}x, and no gateway of {robot} counted a lost link")
         return lines, failures
 
     def final_rmse(self) -> float:

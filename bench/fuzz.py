@@ -4,7 +4,8 @@ A real-time ``swarm sim`` (4 robots, Bayesian, recorded) runs on its embedded ro
 every agent is up, a fuzzer session of its own sends ``--rate`` payloads per second (default 5 000) for
 ``--seconds`` (default 60) round-robin over every robot's ``obs``, ``odom``, ``cmd_vel``, ``belief`` and
 ``pose`` and the swarm's ``clock``, reliable and blocking (so that what is sent is what arrives), each one
-a payload no decoder may take, drawn by a seeded generator from six kinds:
+a payload no decoder may take, drawn by a seeded generator (a pool of up to 40 000, drawn before the clock
+starts, sent in turn) from six kinds:
 
 - ``garbage``: random bytes (1-64) whose first byte is no msgpack map;
 - ``truncated``: a valid message of the key's kind cut short (0 .. n-1 bytes);
@@ -20,6 +21,9 @@ Checked (exit 1 on any failure): every process of the run alive until the end; e
 sent to it (the simulator: every ``cmd_vel``; each agent: its ``obs`` and ``odom``; the recorder: every
 data key); the run completes and converges (final RMSE below 0.2 m); ``swarm view``'s memory bounded (at the
 end of the fuzz within 16 MiB of its value at a third of it: a plateau, not a leak).
+
+Also a failure: Zenoh closing the fuzzer's own link (the router took nothing from it within the blocking
+put's timeout), which loses what its queue held; the fuzzer waits for the link before it sends again.
 
     python bench/fuzz.py [--rate 5000] [--seconds 60] [--clients 50] [--seed 0] [--out bench/results/fuzz]
 """
@@ -53,7 +57,7 @@ import zenoh  # noqa: E402
 from schemas.keys import Keys  # noqa: E402
 from schemas.messages import Belief, NeighborBelief, Odometry, Pose, RangeBearing, Reading, Tick, Twist  # noqa: E402
 from services.config.runtime import free_tcp_port  # noqa: E402
-from services.config.zenoh_config import ZenohOptions, make_config  # noqa: E402
+from services.config.zenoh_config import ZenohOptions, connected, make_config  # noqa: E402
 
 SWARM = [sys.executable, "-m", "services.cli"]
 KINDS = ("obs", "odom", "cmd_vel", "belief", "pose", "clock")
@@ -177,8 +181,7 @@ def main() -> int:
                             "--listen", f"tcp/127.0.0.1:{port}", "--record", str(work / "fuzz.mcap"),
                             "--out", str(work / "sim"), "--quiet", "--log-level", "info"], stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
     view_log = open(work / "view.log", "w")
-    view = subprocess.Popen([*SWARM, "view", "--swarm", swarm, "--http", f"127.0.0.1:{view_port}", "--connect", f"tcp/127.0.0.1:{port}",
-                             "--mode", "client"], stdout=view_log, stderr=subprocess.STDOUT)  # fmt: skip
+    view: subprocess.Popen | None = None
     sent: Counter[str] = Counter()  # key kind/robot -> payloads
     by_how: Counter[str] = Counter()
     tokens = 0
@@ -191,6 +194,17 @@ def main() -> int:
             if sim.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"swarm sim did not come up:\n{(work / 'sim.log').read_text()[-3000:]}")
             time.sleep(0.2)
+        # the viewer once the router is up (a client session does not wait for a router that is not there yet)
+        view = subprocess.Popen([*SWARM, "view", "--swarm", swarm, "--http", f"127.0.0.1:{view_port}", "--connect", f"tcp/127.0.0.1:{port}",
+                                 "--mode", "client"], stdout=view_log, stderr=subprocess.STDOUT)  # fmt: skip
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", view_port), timeout=1).close()
+                break
+            except OSError:
+                if view.poll() is not None or time.monotonic() > deadline + 60:
+                    raise RuntimeError(f"swarm view did not come up:\n{(work / 'view.log').read_text()[-3000:]}") from None
+                time.sleep(0.2)
         procs = descendants(sim.pid) | {view.pid: "view"}
         launcher_rss0 = rss(view.pid)
         sess = zenoh.open(make_config(ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))))
@@ -214,17 +228,33 @@ def main() -> int:
         for _ in range(a.clients):
             clients.append(silent_client(view_port))
         print(f"swarm up; fuzzing {a.rate:g} payloads/s for {a.seconds:g} s, {a.clients} silent viewer clients", flush=True)
+        # drawn before the clock starts (the same seeded draws): sending, not drawing, is what is measured at rate
+        pool = []
+        for i in range(min(int(a.rate * a.seconds), 40_000)):
+            kind, r = targets[i % len(targets)]
+            how = FUZZ[int(rng.integers(len(FUZZ)))]
+            pool.append((pubs[(kind, r)], f"{kind}/{r}", how, spoilt(kind, r or "r0", how, rng)))
         t0 = time.monotonic()
         n = 0
         batch = 50
         next_report = t0 + 10
         rss_third = 0
+        link_losses, paused = 0, 0.0
         while (now := time.monotonic()) < t0 + a.seconds:
+            if not connected(sess):
+                # Zenoh closed this session's link (the router took nothing within the blocking put's timeout): a put
+                # now would go nowhere, uncounted by anyone; wait for the link, and say how often and how long
+                link_losses += 1
+                lost_at = time.monotonic()
+                while not connected(sess) and time.monotonic() < t0 + a.seconds:
+                    time.sleep(0.01)
+                paused += time.monotonic() - lost_at
+                print(f"  {lost_at - t0:4.0f} s: the fuzzer's link to the router was closed; back after {time.monotonic() - lost_at:.1f} s", flush=True)
+                continue
             for _ in range(batch):
-                kind, r = targets[n % len(targets)]
-                how = FUZZ[int(rng.integers(len(FUZZ)))]
-                pubs[(kind, r)].put(spoilt(kind, r or "r0", how, rng))
-                sent[f"{kind}/{r}"] += 1
+                pub, key, how, payload = pool[n % len(pool)]
+                pub.put(payload)
+                sent[key] += 1
                 by_how[how] += 1
                 n += 1
             ahead = t0 + n / a.rate - time.monotonic()
@@ -249,7 +279,7 @@ def main() -> int:
         for c in clients:
             c.close()
         for p in (sim, view):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.send_signal(signal.SIGINT)
                 p.wait(60)
         log.close()
@@ -260,6 +290,10 @@ def main() -> int:
               f"{a.robots} robots, recorded; swarm view beside it"]  # fmt: skip
     total = sum(sent.values())
     lines.append(f"sent {total} payloads in {elapsed:.1f} s ({total / elapsed:.0f}/s): " + ", ".join(f"{h} {by_how[h]}" for h in FUZZ))
+    lines.append(f"  the fuzzer's own link closed by Zenoh {link_losses}x (the router took nothing within the blocking put's timeout), "
+                 f"{paused:.1f} s without a link; what was in its queue then reached no one")  # fmt: skip
+    if link_losses:
+        failures.append(f"the router stopped taking the fuzzer's payloads: its link was closed {link_losses}x")
     per_kind = Counter()
     for k, v in sent.items():
         per_kind[k.split("/")[0]] += v

@@ -18,7 +18,10 @@ Figures (written to ``--out``/soak.txt and printed):
 - the recorder's backlog (samples received, not yet written; its status lines, every 10 s), the
   recording's size per minute.
 
-    python bench/soak.py [--minutes 10] [--robots 256] [--out bench/results/soak]
+Bounds (the verdict, exit 1 past any): missed periods <= 1 %, recording gaps <= 0.1 %, the memory bound
+above, exit 0, no process left.
+
+    python bench/soak.py [--minutes 10] [--robots 256] [--per-process 128] [--out bench/results/soak]
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ from services.config.runtime import free_tcp_port  # noqa: E402
 SWARM = [sys.executable, "-m", "services.cli"]
 SCENARIO = ROOT / "deploy" / "scenarios" / "grid-256.toml"
 GROWTH_SHARE, GROWTH_BYTES = 0.10, 16 << 20  # the stated bound on the middle -> end growth of every process
+MISSED_BOUND = 0.01  # the share of control periods the agents may miss
+GAP_BOUND = 0.001  # the share of messages the recorder may never hear
 KINDS = ("clock", "obs", "odom", "cmd_vel", "belief", "pose")
 
 
@@ -100,7 +105,7 @@ def soak_processes(roots: list[int]) -> dict[int, str]:
         cmd = words[words.index("services.cli") + 1]
         if cmd == "agent":
             robots = words[words.index("--robot") + 1] if "--robot" in words else "?"
-            out[pid] = f"agent host ({len(robots.split(','))} robots from {robots.split(',')[0]})"
+            out[pid] = f"agent host {pid}" if robots == "?" else f"agent host ({len(robots.split(','))} robots from {robots.split(',')[0]})"
         else:
             out[pid] = {"sim": "swarm sim (launcher)", "simulator": "simulator"}.get(cmd, cmd)
     return out
@@ -109,7 +114,8 @@ def soak_processes(roots: list[int]) -> dict[int, str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--per-process", type=int, default=128, help="robots per agent host (default 128: two hosts)")
+    ap.add_argument("--robots", type=int, default=256, help="256: deploy/scenarios/grid-256.toml; else the same grid, this many robots")
+    ap.add_argument("--per-process", type=int, default=128, help="robots per agent host (default 128: two hosts at 256)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak")
     ap.add_argument("--sample-every", type=float, default=5.0, help="[s] between memory samples")
     a = ap.parse_args()
@@ -117,6 +123,14 @@ def main() -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="swarm-soak-"))
     rec_path = work / "soak.mcap"
+    scenario = SCENARIO
+    if a.robots != 256:  # the same jittered 1 m grid and range-limited graph, smaller
+        from bus import realtime_scenario  # noqa: PLC0415  (bench/bus.py: the grid of the real-time figures)
+
+        from services.config.scenario import encode_scenario
+
+        scenario = work / f"grid-{a.robots}.toml"
+        scenario.write_text(encode_scenario(realtime_scenario(a.robots)))
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     swarm = f"soak{os.getpid()}"
@@ -125,7 +139,7 @@ def main() -> int:
     router = subprocess.Popen([*SWARM, "router", "--listen", ep], stdout=logs["router"], stderr=subprocess.STDOUT)
     time.sleep(2.0)
     recorder = subprocess.Popen([*SWARM, "record", str(rec_path), "--swarm", swarm, *bus], stdout=logs["record"], stderr=subprocess.STDOUT)
-    sim = subprocess.Popen([*SWARM, "sim", "--scenario", str(SCENARIO), "--realtime", "--duration", f"{seconds:g}", "--agents-per-process",
+    sim = subprocess.Popen([*SWARM, "sim", "--scenario", str(scenario), "--realtime", "--duration", f"{seconds:g}", "--agents-per-process",
                             str(a.per_process), "--swarm", swarm, "--out", str(work / "sim"), "--force", "--quiet", "--log-level", "info",
                             "--connect", ep], stdout=logs["sim"], stderr=subprocess.STDOUT)  # fmt: skip
     procs = {"router": router, "record": recorder, "sim": sim}
@@ -140,6 +154,8 @@ def main() -> int:
             if sim.poll() is not None:
                 break  # a sample now would miss the swarm's processes: the end is the last sample with them
             now = time.monotonic()
+            if up_at is not None and now - up_at > seconds - 2 * a.sample_every:
+                continue  # the run's end is near: the launcher's plots and analysis after it are not the soak's steady state
             if up_at is None:
                 text = (work / "sim.log").read_text(errors="replace")
                 if re.search(r"all \d+ agents are up", text):
@@ -178,9 +194,9 @@ def main() -> int:
 def report(a: argparse.Namespace, work: Path, samples, sizes, codes: dict[str, int | None], left: dict[int, str]) -> int:  # type: ignore[no-untyped-def]
     sim_log = (work / "sim.log").read_text(errors="replace")
     rec_log = (work / "record.log").read_text(errors="replace")
-    lines = [f"# python bench/soak.py --minutes {a.minutes:g} --per-process {a.per_process}",
+    lines = [f"# python bench/soak.py --minutes {a.minutes:g} --robots {a.robots} --per-process {a.per_process}",
              f"{datetime.now():%Y-%m-%d %H:%M}; {cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}; "
-             f"{SCENARIO.name}, real time, {a.minutes:g} min, recorded by its own swarm record"]  # fmt: skip
+             f"{a.robots} robots (grid, range-limited graph), real time, {a.minutes:g} min, recorded by its own swarm record"]  # fmt: skip
     ok = True
     # the agents' final status lines
     finals = re.findall(r"final periods (\d+), .*?missed periods (\d+), seq gaps (\d+)", sim_log)
@@ -193,7 +209,11 @@ def report(a: argparse.Namespace, work: Path, samples, sizes, codes: dict[str, i
     if twists:
         lines.append(f"twists {twists[1]}, missing {twists[2]}, stale {twists[3]}, deadman stops {twists[4]}")
     share = missed / periods if periods else float("nan")
-    lines.append(f"control periods {periods} over {len(finals)} agents, missed {missed} ({100 * share:.3f} %), input sequence gaps at the agents {gaps_in}")
+    lines.append(f"control periods {periods} over {len(finals)} agents, missed {missed} ({100 * share:.3f} %; bound {100 * MISSED_BOUND:g} %), "
+                 f"input sequence gaps at the agents {gaps_in}")  # fmt: skip
+    if not share <= MISSED_BOUND:
+        ok = False
+        lines.append("  MISSED PERIODS PAST THE BOUND: the machine does not keep this swarm in real time")
     # the recorder
     per_kind: dict[str, list[int]] = defaultdict(lambda: [0, 0])
     for topic, n, g in re.findall(r"^\s+(\S+): (\d+) messages, (\d+) sequence gaps", rec_log, re.M):
@@ -204,6 +224,12 @@ def report(a: argparse.Namespace, work: Path, samples, sizes, codes: dict[str, i
     for kind in KINDS:
         n, g = per_kind.get(kind, [0, 0])
         lines.append(f"  {kind:8s} {n:10d} messages {g:8d} gaps ({100 * g / max(n + g, 1):.3f} %)")
+    n_all, g_all = sum(per_kind[k][0] for k in KINDS if k in per_kind), sum(per_kind[k][1] for k in KINDS if k in per_kind)
+    gap_share = g_all / max(n_all + g_all, 1)
+    lines.append(f"  all kinds: {n_all} messages, {g_all} never heard ({100 * gap_share:.3f} %; bound {100 * GAP_BOUND:g} %)")
+    if gap_share > GAP_BOUND:
+        ok = False
+        lines.append("  RECORDING GAPS PAST THE BOUND: the recorder does not keep up with this swarm")
     backlogs = [int(b) for b in re.findall(r"backlog \d+ \(max (\d+) since the last status", rec_log)]
     if backlogs:
         lines.append(f"recorder backlog per 10 s window: median {statistics.median(backlogs):.0f}, max {max(backlogs)} samples "

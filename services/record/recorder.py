@@ -1,7 +1,9 @@
 """``swarm record``: every key of a swarm (or the given key expressions) into MCAP.
 
-Zenoh callbacks only queue the raw sample and its receive time; the recorder's own loop decodes
-(the same validating codecs as every service), converts to JSON and writes. Bad payloads are
+Samples wait in a Zenoh ring channel (stored without Python: Zenoh's threads never wait for this
+process's interpreter, so a busy recorder cannot stall the router it shares a process with, or its own
+session's link); a pump thread moves them, with their receive time, into the recorder's queue, and the
+recorder's own loop decodes (the same validating codecs as every service), converts to JSON and writes. Bad payloads are
 counted and reported, never written as if valid. Chunks are closed on size *and* every
 ``chunk_seconds`` seconds, so a recorder killed with SIGKILL loses at most that last second
 (``swarm record --recover``, :func:`services.record.mcap_io.recover`, rebuilds the file's index). Per-channel message counts and sequence
@@ -33,6 +35,8 @@ from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, 
 
 log = logging.getLogger("swarm.record")
 QUEUE_LIMIT = 1_000_000  # samples waiting to be written; past it they are counted as overflow
+RING_CAPACITY = 100_000  # samples a subscription holds for the pump; past it the oldest go (seen as sequence gaps)
+PUMP_IDLE = 0.002  # [s] the pump's wait when every ring is empty
 DRAIN_BATCH = 2_000  # samples written between two looks at the clock (chunk flush, split, stop)
 _json = msgspec.json.Encoder()
 
@@ -173,17 +177,33 @@ class Recorder:
         self.max_backlog = 0  # samples queued but not yet written, at most, since the start
         self._window_backlog = 0  # ... since the last status line
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _take(self, key: str, payload: bytes) -> None:
         if self.q.qsize() >= QUEUE_LIMIT:
             self.overflow += 1  # reported at exit and in the stats metadata: never silent
             return
-        self.q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self.q.put_nowait((key, payload, time.time_ns()))
+
+    def _pump(self, subs: list[zenoh.Subscriber], stop: threading.Event) -> None:
+        """Move every sample the rings hold into the queue until ``stop``, then once more."""
+        while True:
+            got = 0
+            for sub in subs:
+                while got < DRAIN_BATCH and (sample := sub.try_recv()) is not None:
+                    self._take(str(sample.key_expr), sample.payload.to_bytes())
+                    got += 1
+            if stop.is_set() and not got:
+                return
+            if not got:
+                stop.wait(PUMP_IDLE)
 
     def run(self, stop: threading.Event, drain_seconds: float = 0.3, on_ready: Callable[[], None] | None = None) -> McapSink:
         """Record until ``stop`` is set; ``on_ready()`` once the subscribers are declared (what is published from
         then on is recorded). Returns the sink, closed."""
         exprs = self.s.keys or [self.keys.all()]
-        subs = [self.session.declare_subscriber(e, self._on_sample) for e in exprs]
+        subs = [self.session.declare_subscriber(e, zenoh.handlers.RingChannel(RING_CAPACITY)) for e in exprs]
+        pump_stop = threading.Event()
+        pump = threading.Thread(target=self._pump, args=(subs, pump_stop), name="recorder-pump", daemon=True)
+        pump.start()
         token = self.session.liveliness().declare_token(self.keys.world("recorder"))  # for swarm status
         self.sink = sink = McapSink(self.s)
         self.ready.set()
@@ -204,6 +224,8 @@ class Recorder:
         except OSError as exc:  # a full disk, a vanished mount: the recording ends here, what was flushed stays readable
             self._failed(sink, exc)
         finally:
+            pump_stop.set()
+            pump.join()
             for sub in subs:
                 sub.undeclare()
             token.undeclare()
