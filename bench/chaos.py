@@ -81,6 +81,9 @@ from services.real.fakes.lab import FakeLab, FakeLabSettings  # noqa: E402
 from services.real.fakes.proxy import CuttableLink  # noqa: E402
 from services.real.gateways.khepera import wheel_units  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import cpu_model, proc_table  # noqa: E402  (bench/procs.py)
+
 SWARM = [sys.executable, "-m", "services.cli"]
 EXAMPLE = ROOT / "deploy" / "labs" / "mixed-2real-2sim.toml"
 DEADMAN_SLACK = 0.3  # [s] past cmd_timeout: the gateway's period (50 ms) and a loaded machine's scheduling
@@ -179,20 +182,6 @@ class Heard:
             return bool(self.times.get(key))
 
 
-def proc_table() -> dict[int, tuple[int, int, list[str]]]:
-    """pid -> (parent pid, session id, argument list) of every live process."""
-    out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            rest = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            args = [a.decode(errors="replace") for a in (d / "cmdline").read_bytes().split(b"\0") if a]
-        except OSError:
-            continue
-        if rest[0] not in "ZX":
-            out[int(d.name)] = (int(rest[1]), int(rest[3]), args)
-    return out
 
 
 def lab_child(lab_pid: int, target: str) -> int | None:
@@ -646,11 +635,6 @@ class Chaos:
         return float(rows[-1][head.index("mean")]) if rows else math.inf
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> int:

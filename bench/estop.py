@@ -68,6 +68,8 @@ from services.config.runtime import free_port_run, free_tcp_port
 from services.config.settings import convert
 from services.real.fakes.lab import FakeLab, FakeLabSettings
 
+from procs import cpu_model  # noqa: E402  (bench/procs.py; bench/ is this script's first path)
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "deploy" / "labs" / "mixed-2real-2sim.toml"
 SWARM = [sys.executable, "-m", "services.cli"]
@@ -87,14 +89,6 @@ STOP_WITHIN = 10.0  # [s] a zero command later than this is a failure, not a fig
 EXIT_WITHIN = 60.0  # [s] for swarm lab to end after the stop
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def session_members(sid: int) -> list[int]:

@@ -59,6 +59,9 @@ from schemas.messages import Belief, NeighborBelief, Odometry, Pose, RangeBearin
 from services.config.runtime import free_tcp_port  # noqa: E402
 from services.config.zenoh_config import ZenohOptions, connected, make_config  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import cpu_model, proc_table, rss, swarm_command, tree  # noqa: E402  (bench/procs.py)
+
 SWARM = [sys.executable, "-m", "services.cli"]
 KINDS = ("obs", "odom", "cmd_vel", "belief", "pose", "clock")
 FUZZ = ("garbage", "truncated", "oversized", "wrong-type", "non-finite", "wrong-kind")
@@ -112,39 +115,15 @@ def spoilt(kind: str, robot: str, how: str, rng: np.random.Generator) -> bytes:
     return _enc.encode(valid("clock", robot) if kind != "clock" else valid("pose", robot))  # wrong-kind
 
 
-def rss(pid: int) -> int:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
 
 
 def descendants(pid: int) -> dict[int, str]:
     """pid -> command of ``pid`` and every process below it."""
-    table = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                rest = (d / "stat").read_text().rsplit(")", 1)[1].split()
-                args = [a.decode(errors="replace") for a in (d / "cmdline").read_bytes().split(b"\0") if a]
-            except OSError:
-                continue
-            if rest[0] not in "ZX":
-                table[int(d.name)] = (int(rest[1]), args)
-    keep = {pid} if pid in table else set()
-    while True:
-        new = {p for p, (pp, _) in table.items() if pp in keep} - keep
-        if not new:
-            break
-        keep |= new
+    table = proc_table()
     out = {}
-    for p in keep:
-        args = table[p][1]
-        i = args.index("services.cli") if "services.cli" in args else -1
-        cmd = args[i + 1] if 0 <= i < len(args) - 1 else "?"
+    for p in tree([pid], table):
+        args = table[p][2]
+        cmd = swarm_command(args)
         if cmd == "agent" and "--robot" in args:
             cmd += " " + args[args.index("--robot") + 1]
         out[p] = cmd
@@ -206,7 +185,7 @@ def main() -> int:
                     raise RuntimeError(f"swarm view did not come up:\n{(work / 'view.log').read_text()[-3000:]}") from None
                 time.sleep(0.2)
         procs = descendants(sim.pid) | {view.pid: "view"}
-        launcher_rss0 = rss(view.pid)
+        launcher_rss0 = rss(view.pid) or 0
         sess = zenoh.open(make_config(ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",))))
         targets = [(kind, r) for r in robots for kind in KINDS if kind != "clock"] + [("clock", None)]
         pubs = {(kind, r): sess.declare_publisher(keys.clock() if kind == "clock" else getattr(keys, kind)(r),
@@ -261,16 +240,16 @@ def main() -> int:
             if ahead > 0:
                 time.sleep(ahead)
             if not rss_third and now - t0 >= a.seconds / 3:
-                rss_third = rss(view.pid)
+                rss_third = rss(view.pid) or 0
             if now >= next_report:
                 next_report += 10
-                print(f"  {now - t0:4.0f} s: {n} payloads sent ({n / (now - t0):.0f}/s), {tokens} tokens; swarm view {rss(view.pid) / 2**20:.0f} MiB", flush=True)
+                print(f"  {now - t0:4.0f} s: {n} payloads sent ({n / (now - t0):.0f}/s), {tokens} tokens; swarm view {(rss(view.pid) or 0) / 2**20:.0f} MiB", flush=True)
         elapsed = time.monotonic() - t0
         time.sleep(2.0)  # what is still on its way arrives before anything is counted or closed
         stop.set()
         spammer.join(5)
         alive_at_end = {p: c for p, c in procs.items() if rss(p)}
-        launcher_rss1 = rss(view.pid)
+        launcher_rss1 = rss(view.pid) or 0
         for p in pubs.values():
             p.undeclare()
         sess.close()
@@ -339,11 +318,6 @@ def main() -> int:
     return 0 if not failures else 1
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -45,6 +45,9 @@ sys.path.insert(0, str(ROOT))
 
 from services.config.runtime import free_tcp_port  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import cpu_model, proc_table, rss, swarm_command, tree  # noqa: E402  (bench/procs.py)
+
 SWARM = [sys.executable, "-m", "services.cli"]
 SCENARIO = ROOT / "deploy" / "scenarios" / "grid-256.toml"
 GROWTH_SHARE, GROWTH_BYTES = 0.10, 16 << 20  # the stated bound on the middle -> end growth of every process
@@ -53,57 +56,22 @@ GAP_BOUND = 0.001  # the share of messages the recorder may never hear
 KINDS = ("clock", "obs", "odom", "cmd_vel", "belief", "pose")
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
-def rss(pid: int) -> int | None:
-    """Resident memory [bytes] of ``pid``, or None when it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
 
 
-def _proc_table() -> dict[int, tuple[int, list[str]]]:
-    """pid -> (parent pid, argument list) of every live process."""
-    out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            rest = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            args = (d / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if rest[0] not in "ZX":
-            out[int(d.name)] = (int(rest[1]), [a.decode(errors="replace") for a in args if a])
-    return out
 
 
 def soak_processes(roots: list[int]) -> dict[int, str]:
     """pid -> role of every live process the soak started (``roots``) and their descendants."""
-    table = _proc_table()
-    keep = {r for r in roots if r in table}
-    grew = True
-    while grew:
-        new = {pid for pid, (ppid, _) in table.items() if ppid in keep} - keep
-        grew = bool(new)
-        keep |= new
+    table = proc_table()
     out = {}
-    for pid in keep:
-        words = table[pid][1]
-        if "services.cli" not in words or words.index("services.cli") + 1 >= len(words):
+    for pid in tree(roots, table):
+        words = table[pid][2]
+        cmd = swarm_command(words)
+        if cmd == "?":
             out[pid] = " ".join(words)[:36]
-            continue
-        cmd = words[words.index("services.cli") + 1]
-        if cmd == "agent":
+        elif cmd == "agent":
             robots = words[words.index("--robot") + 1] if "--robot" in words else "?"
             out[pid] = f"agent host {pid}" if robots == "?" else f"agent host ({len(robots.split(','))} robots from {robots.split(',')[0]})"
         else:

@@ -42,6 +42,7 @@ from services.offline.executor import DaskExecutor, ProcessPoolExecutor
 from services.offline.experiment import run_experiment
 from services.offline.results import write_rmse_csv, write_rows_csv
 from services.offline.sweep import Sweep, cell_dir, prepare, run_cells, write_outputs
+from procs import cpu_model  # noqa: E402  (bench/procs.py; bench/ is this script's first path)
 
 DEFAULT_GRID = ["agent.walk_sigma=0.05,0.2", "world.obs_rate=0.5,1.0"]
 DEFAULT_RUNS = 50  # per cell and controller, the small grid
@@ -117,15 +118,6 @@ def versions() -> str:
     return f"python {platform.python_version()}, numpy {np.__version__}, dask {dask.__version__}, distributed {distributed.__version__}"
 
 
-def cpu_model() -> str:
-    """The CPU's model name (Linux), or the platform's processor string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:

@@ -1,0 +1,60 @@
+"""What the benchmarks read of this machine and its processes from /proc: the CPU's name, a process's resident
+memory, every live process with its parent, session and arguments, a process tree."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def rss(pid: int) -> int | None:
+    """Resident memory [bytes] of ``pid``, or None when it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def proc_table() -> dict[int, tuple[int, int, list[str]]]:
+    """pid -> (parent pid, session id, argument list) of every live process (zombies left out)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            rest = (d / "stat").read_text().rsplit(")", 1)[1].split()  # after the name, which may hold spaces and parentheses
+            args = [a.decode(errors="replace") for a in (d / "cmdline").read_bytes().split(b"\0") if a]
+        except OSError:
+            continue
+        if rest[0] not in "ZX":
+            out[int(d.name)] = (int(rest[1]), int(rest[3]), args)
+    return out
+
+
+def tree(roots: list[int], table: dict[int, tuple[int, int, list[str]]] | None = None) -> set[int]:
+    """The live processes among ``roots`` and every descendant of theirs."""
+    table = proc_table() if table is None else table
+    keep = {r for r in roots if r in table}
+    while new := {pid for pid, (ppid, _, _) in table.items() if ppid in keep} - keep:
+        keep |= new
+    return keep
+
+
+def swarm_command(args: list[str]) -> str:
+    """The ``swarm`` command of an argument list (``python -m services.cli CMD ...``), or "?"."""
+    i = args.index("services.cli") if "services.cli" in args else -1
+    return args[i + 1] if 0 <= i < len(args) - 1 else "?"
