@@ -31,16 +31,22 @@ mcap-check:
 chromium:
 	@command -v chromium >/dev/null || (test $$(id -u) = 0 && apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium) || true
 
-# the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
-# container images are built by the tests that use them (make image, make zenohd-image: cached layers)
-test: $(STAMP) mcap-check zenohd chromium
-	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q --durations=25
-
 # the edit loop: every test but those marked slow, docker, browser or realtime (pyproject.toml says what each
-# means); `make test` above, what CI runs, still runs them all
+# means); `make test` below, what CI runs, still runs them all
 FAST := not slow and not docker and not browser and not realtime
+TEST_ENV = SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD)
+
+# the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
+# container images are built by the tests that use them (make image, make zenohd-image: cached layers).
+# Two passes: the fast tests on two workers (pytest-xdist; they mostly wait on the processes they start:
+# 160 s instead of 300 on 2 cores), then the rest one at a time (their substance is wall-clock time, a
+# container engine or a long run: a second worker beside them would be a load they were not written for)
+test: $(STAMP) mcap-check zenohd chromium
+	$(TEST_ENV) $(BIN)/python -m pytest -q -n 2 -m "$(FAST)" --durations=10
+	$(TEST_ENV) $(BIN)/python -m pytest -q -m "not ($(FAST))" --durations=25
+
 test-fast: $(STAMP) mcap-check zenohd
-	SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) $(BIN)/python -m pytest -q -m "$(FAST)"
+	$(TEST_ENV) $(BIN)/python -m pytest -q -n 2 -m "$(FAST)"
 
 # the docs site into site/ (not tracked): the generated pages are rewritten first (docs/gen.py), then built
 # --strict (a broken link or a page outside the nav is an error); open site/index.html

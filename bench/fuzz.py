@@ -146,8 +146,11 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=50, help="WebSocket clients that never read (default 50)")
     ap.add_argument("--robots", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-token-spam", action="store_true", help="leave out the liveliness spam (to tell its effect from the payloads')")
+    ap.add_argument("--how", choices=FUZZ, action="append", help="only this kind of garbage (repeatable; default: all six)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "fuzz")
     a = ap.parse_args()
+    hows = tuple(a.how or FUZZ)
     rng = np.random.default_rng(a.seed)
     work = Path(tempfile.mkdtemp(prefix="swarm-fuzz-"))
     port, view_port = free_tcp_port(), free_tcp_port()
@@ -203,7 +206,8 @@ def main() -> int:
                 tok.undeclare()
 
         spammer = threading.Thread(target=spam, daemon=True)
-        spammer.start()
+        if not a.no_token_spam:
+            spammer.start()
         for _ in range(a.clients):
             clients.append(silent_client(view_port))
         print(f"swarm up; fuzzing {a.rate:g} payloads/s for {a.seconds:g} s, {a.clients} silent viewer clients", flush=True)
@@ -211,7 +215,7 @@ def main() -> int:
         pool = []
         for i in range(min(int(a.rate * a.seconds), 40_000)):
             kind, r = targets[i % len(targets)]
-            how = FUZZ[int(rng.integers(len(FUZZ)))]
+            how = hows[int(rng.integers(len(hows)))]
             pool.append((pubs[(kind, r)], f"{kind}/{r}", how, spoilt(kind, r or "r0", how, rng)))
         t0 = time.monotonic()
         n = 0
@@ -264,11 +268,12 @@ def main() -> int:
         log.close()
         view_log.close()
     out = (work / "sim.log").read_text(errors="replace")
-    lines += [f"# python bench/fuzz.py --rate {a.rate:g} --seconds {a.seconds:g} --clients {a.clients} --seed {a.seed}",
+    flags = (" --no-token-spam" if a.no_token_spam else "") + "".join(f" --how {h}" for h in a.how or ())
+    lines += [f"# python bench/fuzz.py --rate {a.rate:g} --seconds {a.seconds:g} --clients {a.clients} --seed {a.seed}{flags}",
               f"{datetime.now():%Y-%m-%d %H:%M}; {cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}; swarm sim --realtime, "
               f"{a.robots} robots, recorded; swarm view beside it"]  # fmt: skip
     total = sum(sent.values())
-    lines.append(f"sent {total} payloads in {elapsed:.1f} s ({total / elapsed:.0f}/s): " + ", ".join(f"{h} {by_how[h]}" for h in FUZZ))
+    lines.append(f"sent {total} payloads in {elapsed:.1f} s ({total / elapsed:.0f}/s): " + ", ".join(f"{h} {by_how[h]}" for h in hows))
     lines.append(f"  the fuzzer's own link closed by Zenoh {link_losses}x (the router took nothing within the blocking put's timeout), "
                  f"{paused:.1f} s without a link; what was in its queue then reached no one")  # fmt: skip
     if link_losses:

@@ -67,8 +67,19 @@ def test_the_zenohd_router_variant(tmp_path: Path) -> None:
 
 def test_the_shipped_compose_file_is_what_the_generator_writes(tmp_path: Path) -> None:
     generate(tmp_path, "--robots", "4")
-    for rel in ("compose.yaml", "compose-config/scenario.toml", "compose-config/router.json5"):
+    for rel in ("compose.yaml", "run.sh", "compose-config/scenario.toml", "compose-config/router.json5"):
         assert (DEPLOY / rel).read_text() == (tmp_path / rel).read_text(), f"deploy/{rel} is stale: run swarm compose --robots 4 --out deploy"
+
+
+def test_the_run_script_is_executable_sh_and_never_aborts_on_a_container_exit(tmp_path: Path) -> None:
+    generate(tmp_path, "--robots", "2")
+    script = tmp_path / "run.sh"
+    assert script.stat().st_mode & 0o111 == 0o111
+    assert subprocess.run(["sh", "-n", str(script)], capture_output=True).returncode == 0  # it parses as POSIX sh
+    code = "\n".join(ln for ln in script.read_text().splitlines() if not ln.lstrip().startswith("#"))
+    # --exit-code-from and --abort-on-container-exit stop the swarm when a crashed container exits (its restart lost)
+    assert "up --detach" in code and "--exit-code-from" not in code and "--abort-on-container-exit" not in code
+    assert 'exit "$status"' in code and "docker wait" in code
 
 
 def test_two_hosts_a_router_each_linked_agents_alternate(tmp_path: Path) -> None:
@@ -195,7 +206,7 @@ def test_secure_secrets_are_0600_in_0700_folders_owned_by_the_containers_user(se
         st = d.stat()
         assert (stat.S_IMODE(st.st_mode), st.st_uid) == (0o700, owner), (d, oct(st.st_mode), st.st_uid)
     # nothing else is readable by another user but what is public: certificates, configs without a password, the compose file
-    public = {"compose.yaml", "compose-config/scenario.toml", "compose-config/router.json5", "compose-config/secure/router.json5",
+    public = {"compose.yaml", "run.sh", "compose-config/scenario.toml", "compose-config/router.json5", "compose-config/secure/router.json5",
               *(f"compose-config/secure/certs/{n}.pem" for n in ["ca", *identities])}  # fmt: skip
     shared = {str(f.relative_to(out)) for f in out.rglob("*") if f.is_file() and f.stat().st_mode & 0o044}
     assert shared == public, sorted(shared ^ public)

@@ -1,7 +1,7 @@
 """A generated compose swarm on the real Docker engine: it converges, and it survives the faults it should.
 
-Each test writes a compose file with ``swarm compose``, runs ``docker compose up --exit-code-from
-simulator`` (or ``docker-compose``) as a user would, injects its fault by killing a container's
+Each test writes a compose file with ``swarm compose``, runs it with the ``run.sh`` written beside it
+(``up --detach`` under ``docker compose`` or ``docker-compose``, until the simulator exits) as a user would, injects its fault by killing a container's
 process from the host (a crash: the restart policy applies, as it does not to ``docker kill``), reads
 the recording back on the host, and takes the project down; no container is left behind. Without a
 Docker engine the tests skip, except under CI=true, where that fails.
@@ -79,10 +79,11 @@ class Project:
         return subprocess.run([*self.cli, "-p", self.name, *args], cwd=self.dir, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
     def up(self) -> float:
-        """Start ``up --exit-code-from simulator``; the wall time [s, Unix] it was started."""
+        """Start ``run.sh`` (as this test's compose tool, under its project name); the wall time [s, Unix] it was started."""
         t = time.time()
         self._out = open(self.log, "w")
-        self.proc = subprocess.Popen([*self.cli, "-p", self.name, "up", "--exit-code-from", "simulator"], cwd=self.dir,
+        env = {**os.environ, "COMPOSE": " ".join(self.cli), "COMPOSE_PROJECT_NAME": self.name}
+        self.proc = subprocess.Popen(["sh", str(self.dir / "run.sh")], cwd=self.dir, env=env,
                                      stdout=self._out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)  # fmt: skip
         return t
 
@@ -277,7 +278,7 @@ def test_two_hosts_cut_apart_for_5_s_converge_after_the_heal(project, request, t
     assert out.returncode == 0, out.stderr
     time.sleep(5.0)  # the fault itself: the partition lasts 5 s
     healed = time.time()
-    out = docker("network", "connect", link, router1)
+    out = docker("network", "connect", "--alias", "router-1", link, router1)  # under its name again, as compose attached it
     assert out.returncode == 0, out.stderr
     rc = p.wait(400)
     text = p.text()
@@ -349,17 +350,20 @@ def test_a_secure_compose_swarm_converges_and_a_stranger_cannot_join(project, im
 
 def test_a_compose_swarm_under_seeded_chaos_says_so_converges_and_leaves_nothing(project, tmp_path: Path, capsys) -> None:
     """bench/chaos.py's Docker twin: a real-time compose swarm of 4, recorded, under 45 s of seeded faults, one every
-    3-7 s: an agent's container or the router's disconnected from the network for 2-4 s. Then 30 s without. (No
-    container is killed here: `up --exit-code-from simulator` implies `--abort-on-container-exit`, and
-    `docker-compose` v1 aborts the whole swarm when it sees any container exit, before its restart policy brings it
-    back: a race, which the single-kill tests above win; a router that comes back on a new address also leaves a
-    restarted agent unable to resolve it for a while, and that agent's exit 2 aborts the swarm the same way.)
-    Every fault shows: in the simulator's log (its robots held by their deadman) and as a gap in the recording; the run ends INCOMPLETE (exit 1); the swarm converges after the last
-    fault; `down` leaves no container and no network."""
+    3-7 s: an agent's container or the router's disconnected from the network for 2-4 s, or its process SIGKILLed
+    from the host (a crash: its restart policy brings it back; run.sh does not abort the swarm on the exit, as
+    `up --exit-code-from simulator` did). Each kind comes once in a seeded order, then at random. Then 30 s without.
+    Every fault shows: in the simulator's log (its robots held by their deadman) and as a gap in the recording; the
+    run ends INCOMPLETE (exit 1); the swarm converges after the last fault; `down` leaves no container and no network.
+    A container is connected again under its service's name (`--alias`, as compose attached it): without it the
+    name `router` resolves no more, so the clients' links survive the cut but no client reconnects after the
+    router's next crash, and a restarted agent cannot open its session (seen: a partition does not do that)."""
     import random
 
-    rng = random.Random(5)  # the router off the network twice, r0's container twice, r3's twice
+    rng = random.Random(5)
     robots = ["r0", "r1", "r2", "r3"]
+    kinds = ["disconnect agent", "disconnect router", "crash agent", "crash router"]
+    order = rng.sample(kinds, len(kinds))
     p = project("--robots", "4", "--realtime", "--record", "--duration", "100")
     p.up()
     p.wait_for("all 4 agents are up", 180)
@@ -369,39 +373,65 @@ def test_a_compose_swarm_under_seeded_chaos_says_so_converges_and_leaves_nothing
     end = time.monotonic() + 45.0
     while time.monotonic() < end:
         time.sleep(rng.uniform(3.0, 7.0))
-        kind, robot = rng.choice(["disconnect agent", "disconnect router"]), rng.choice(robots)
-        service = "router" if kind == "disconnect router" else f"agent-{robot}"
+        kind = order.pop(0) if order else rng.choice(kinds)
+        robot = rng.choice(robots)
+        service = "router" if kind.endswith("router") else f"agent-{robot}"
+        pid = 0
+        for _ in range(300):  # a crashed container may still be restarting: its process is the fault's target
+            pid = p.host_pid(service)
+            if pid > 0:
+                break
+            time.sleep(0.1)
+        assert pid > 0, f"{service} not running again 30 s after its crash"
         t = time.time()
-        (cid,) = p.containers(service)
-        assert docker("network", "disconnect", net, cid).returncode == 0
-        time.sleep(rng.uniform(2.0, 4.0))
-        assert docker("network", "connect", net, cid).returncode == 0
+        if kind.startswith("crash"):
+            os.kill(pid, signal.SIGKILL)
+        else:
+            (cid,) = p.containers(service)
+            assert docker("network", "disconnect", net, cid).returncode == 0
+            time.sleep(rng.uniform(2.0, 4.0))
+            assert docker("network", "connect", "--alias", service, net, cid).returncode == 0
         faults.append((kind, robot, t, time.time()))
     rc = p.wait(400)
     text = p.text()
     assert rc == 1 and "run INCOMPLETE" in text, text[-6000:]
-    kinds = {k for k, *_ in faults}
-    assert len(faults) >= 6 and kinds == {"disconnect agent", "disconnect router"}, faults
-    # every fault held robots in deadman: its own robot (an agent cut off), or all of them (the router cut off: its
-    # TCP links do not break on a cut, so the simulator hears of no lost route within 2-4 s, only of silent robots)
-    onsets = {r: len(re.findall(rf"{r}: no twist for [\d.]+ s at step \d+: stopped \(deadman\)", text)) for r in robots}
-    for r in robots:
-        expect = sum(1 for kind, robot, *_ in faults if kind == "disconnect router" or robot == r)
-        assert onsets[r] >= expect, (r, onsets, faults)
+    assert len(faults) >= 6 and {k for k, *_ in faults} == set(kinds), faults
     path = p.dir / "recordings" / "run.mcap"
-    twists: dict[str, list[float]] = {}
+    raw: dict[str, list[float]] = {}
     for r in read_records(path):
         if r.topic.endswith("/cmd_vel"):
-            twists.setdefault(r.data["robot"], []).append(r.log_time * 1e-9)
-    for kind, robot, t0, t1 in faults:  # the fault is a hole in what was recorded of that robot's twists (all: the router)
-        for who in robots if kind == "disconnect router" else [robot]:
-            t = np.array(sorted(twists[who]))
-            span = t[(t > t0 - 2.0) & (t < t1 + 5.0)]
-            assert len(span) < 2 or np.diff(span).max() > 0.4, f"{kind} {robot} at {t0:.1f}: no gap in {who}'s twists"
+            raw.setdefault(r.data["robot"], []).append(r.log_time * 1e-9)
+    twists = {r: np.array(sorted(t)) for r, t in raw.items()}
+    hits = lambda r: [f for f in faults if f[0].endswith("router") or f[1] == r]  # noqa: E731  # the faults that silence r
+
+    def resumed(r: str, t0: float, t1: float) -> float:
+        """When r's twists came back [s, Unix] after the hole that the fault (t0, t1) made in them (there must be one)."""
+        t = twists[r]
+        holes = np.nonzero((t[1:] > t0) & (t[:-1] < t1 + 5.0) & (np.diff(t) > 0.4))[0]
+        assert len(holes), f"fault at {t0:.1f} (to {t1:.1f}): no gap in {r}'s twists\n{faults}"
+        return float(t[holes[0] + 1])
+
+    # every fault is a hole in what was recorded of its robot's twists (all robots': the router), and held its robot
+    # in deadman (the router's: every robot; a cut does not break its TCP links, so the simulator may hear of no lost
+    # route, only of silent robots); a fault that came while its robot was still held by the one before adds no onset
+    onsets = {r: len(re.findall(rf"{r}: no twist for [\d.]+ s at step \d+: stopped \(deadman\)", text)) for r in robots}
+    recovery: dict[str, list[float]] = {}  # kind -> fault's end to its robots' twists all back [s]
+    for kind, robot, t0, t1 in faults:
+        recovery.setdefault(kind, []).append(max(resumed(r, t0, t1) for r in (robots if kind.endswith("router") else [robot])) - t1)
+    for r in robots:
+        episodes, back = 0, -np.inf
+        for _, _, t0, t1 in hits(r):
+            episodes += t0 > back
+            back = max(back, resumed(r, t0, t1))
+        assert onsets[r] >= episodes, (r, onsets, episodes, faults)
+    for kind, robot, *_ in faults:  # a crashed agent's container came back: the simulator saw it leave and rejoin
+        if kind == "crash agent":
+            assert f"agent {robot} left" in text and f"agent {robot} rejoined" in text, (kind, robot, text[-6000:])
     rmse = analyze(path, tmp_path / "analysis")
     assert rmse[-1, 1] < 0.3, f"final RMSE {rmse[-1, 1]:.2f} m"
     p.down()
     assert docker("network", "ls", "--quiet", "--filter", f"name={p.name}").stdout.split() == [], "networks left behind"
     with capsys.disabled():
-        print(f"\ncompose chaos: {len(faults)} faults ({', '.join(f'{k} {r}' for k, r, *_ in faults)}); "
+        print(f"\ncompose chaos: {len(faults)} faults ({', '.join(f'{k} {r}' for k, r, *_ in faults)}); twists back after (fault's end ->) "
+              + "; ".join(f"{k} p50 {np.median(v):.2f} max {max(v):.2f} s" for k, v in sorted(recovery.items())) + "; "
               f"RMSE {rmse[0, 1]:.2f} -> {rmse[-1, 1]:.3f} m; {next((ln for ln in text.splitlines() if 'run INCOMPLETE' in ln), '')[-200:]}")

@@ -469,3 +469,25 @@ def test_a_real_time_run_that_spent_its_steps_in_deadman_says_so_and_is_incomple
     assert any(n.startswith("r1: twists again") and "in deadman" in n for n in notes), notes
     assert 0.05 < res.deadman_share < 0.4, res.deadman_share
     assert not res.complete and verdict.startswith("run INCOMPLETE") and "held by the deadman" in verdict, res.report
+
+
+@pytest.mark.realtime
+def test_a_real_time_run_whose_route_never_came_back_says_so(procs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Found by the chaos run's Docker twin: a router cut off and then killed left every client without a route to the
+    end of the run; the simulator said `1 outage(s) of the route` (the one before, which had ended) and nothing of
+    the outage still going at its end. Here the router is killed 1 s into a 6 s real-time run and never comes back:
+    the run is INCOMPLETE and says from which step the route was gone, and that it never came back."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = start_router(procs, endpoint)
+    sim = procs.start([*SWARM, "simulator", "--connect", endpoint, "--realtime", "--wait-agents", "0", "--duration", "6",
+                       "--swarm", f"neverback{os.getpid()}", "--log-level", "info"])  # fmt: skip
+    sim.wait_for_line("simulator up", stream="stderr", timeout=UP_WITHIN)
+    time.sleep(1.0)  # the run under way: its route is there, then gone for good
+    router.kill()
+    rc, _ = exit_status(sim, 30, "simulator")
+    out = sim.output()
+    print(f"\n[route never back] exit {rc}; {next((ln for ln in out.splitlines() if 'run INCOMPLETE' in ln), '')}")
+    assert rc == 1, out
+    assert stderr_lines(sim, "has no route to the swarm"), out
+    m = re.search(r"no route to the swarm from step (\d+) to the end \(([\d.]+) s\): the route never came back", out)
+    assert m and int(m[1]) > 0 and 3.0 < float(m[2]) < 6.0, out

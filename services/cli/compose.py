@@ -13,8 +13,10 @@ DESCRIPTION = (
     "Write OUT/compose.yaml and OUT/compose-config/ (scenario.toml, router.json5): a router (swarm router or zenohd), "
     "the simulator, agents r0..rN-1 each in its own container, and with --record the recorder writing "
     "OUT/recordings/run.mcap; health checks by swarm status, restart policies (router and agents come back after a "
-    "crash; the simulator's exit ends the run). Run it with: docker compose up --exit-code-from simulator "
-    "(docker-compose works too). The image comes from make image. With --secure, OUT/compose-config/secure/ holds "
+    "crash; the simulator's exit ends the run). Run it with OUT/run.sh: up --detach, the logs followed until the simulator "
+    "exits, then every container stopped; its exit status is the simulator's (docker compose or docker-compose). Not "
+    "up --exit-code-from simulator: that stops the whole swarm when any container exits, before its restart policy "
+    "brings it back. The image comes from make image. With --secure, OUT/compose-config/secure/ holds "
     "a certificate, a key and a password per process (swarm secure-config), mode 0600 in folders of mode 0700 (the CA's "
     "key is discarded after signing); each container mounts only its own identity's files and the read-only status "
     "identity of its health check. Run by root, the files are given to the images' user (uid 10001); run by another "
@@ -72,5 +74,5 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
     files = write_compose(settings, out)
     print(f"wrote {', '.join(str(f) for f in files)}")
-    print(f"run it: cd {out} && docker compose up --exit-code-from simulator")
+    print(f"run it: {out / 'run.sh'}    (then: cd {out} && docker compose down)")
     return 0

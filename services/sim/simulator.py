@@ -97,6 +97,8 @@ class SimResult:
     outages: list[dict[str, float]] = field(default_factory=list)  # per outage: step, seconds without a route, seconds to resume
     unresponsive: dict[str, str] = field(default_factory=dict)  # agents dropped with their token alive -> why
     max_deadman_share: float = 1.0  # real time: the most of the robot-steps the deadman may hold for a complete run
+    # real time: the route lost and not back when the run ended: (step it went, seconds without it to the end)
+    route_lost_at_end: tuple[int, float] | None = None
 
     @property
     def deadman_share(self) -> float:
@@ -110,12 +112,13 @@ class SimResult:
 
     @property
     def complete(self) -> bool:
-        """Every step simulated, no agent dropped, no twist missing."""
+        """Every step simulated, no agent dropped, no twist missing, the route to the swarm there at the end (real time)."""
         return (
             self.ended_early is None
             and self.poses.shape[0] == self.steps_planned + 1
             and not self.dropped_agents
             and self.stats.get("missing_twists", 0) == 0
+            and self.route_lost_at_end is None
             and self.deadman_share <= self.max_deadman_share
         )
 
@@ -131,6 +134,9 @@ class SimResult:
                        + "".join(f" ({r}: {why})" for r, why in self.unresponsive.items()))  # fmt: skip
         if self.stats.get("missing_twists", 0):
             out.append(f"{self.stats['missing_twists']} twists missing")
+        if self.route_lost_at_end is not None:
+            step, secs = self.route_lost_at_end
+            out.append(f"no route to the swarm from step {step} to the end ({secs:.1f} s): the route never came back")
         if self.deadman_share > self.max_deadman_share:
             out.append(f"robots held by the deadman (no fresh twist) for {100 * self.deadman_share:.1f} % of their steps "
                        f"(at most {100 * self.max_deadman_share:g} %)" + (f"; {len(self.outages)} outage(s) of the route" if self.outages else ""))  # fmt: skip
@@ -167,6 +173,7 @@ class Simulator:
         self._latest: dict[str, tuple[float, float, float]] = {}  # realtime: robot -> (u, omega, arrival time)
         self._held: dict[str, float] = {}  # realtime: robots in deadman -> since when [s, monotonic]
         self._route_lost: float | None = None  # realtime: when the route to the swarm went [s, monotonic]
+        self._route_lost_step = 0  # realtime: the step it went at
         self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
         n = len(self.names)
         self.applied = np.zeros((n, 2))
@@ -326,6 +333,7 @@ class Simulator:
             list(self.outages),
             dict(self.unresponsive),
             self.s.max_deadman_share if self.s.clock == "realtime" else 1.0,
+            None if self._route_lost is None else (self._route_lost_step, time.monotonic() - self._route_lost),
         )
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
@@ -545,7 +553,7 @@ class Simulator:
         """Real time: say when this simulator loses its route to the swarm and when it is back (an outage)."""
         up = self.connected()
         if not up and self._route_lost is None:
-            self._route_lost = now
+            self._route_lost, self._route_lost_step = now, step
             log.warning("step %d: this simulator has no route to the swarm (no router or peer): its robots stop on their deadman", step)
         elif up and self._route_lost is not None:
             log.warning("step %d: the route to the swarm is back after %.1f s", step, now - self._route_lost)
