@@ -147,6 +147,7 @@ def main() -> int:
     ap.add_argument("--robots", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-token-spam", action="store_true", help="leave out the liveliness spam (to tell its effect from the payloads')")
+    ap.add_argument("--token-role", default="agent", help="the spam's tokens are swarm/<swarm>/fuzzN/alive/ROLE (default agent: what the simulator watches)")
     ap.add_argument("--how", choices=FUZZ, action="append", help="only this kind of garbage (repeatable; default: all six)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "fuzz")
     a = ap.parse_args()
@@ -200,7 +201,7 @@ def main() -> int:
             nonlocal tokens
             live = sess.liveliness()
             while not stop.is_set():
-                tok = live.declare_token(f"swarm/{swarm}/fuzz{tokens}/alive/agent")
+                tok = live.declare_token(f"swarm/{swarm}/fuzz{tokens}/alive/{a.token_role}")
                 tokens += 1
                 time.sleep(0.005)
                 tok.undeclare()
@@ -251,7 +252,8 @@ def main() -> int:
         elapsed = time.monotonic() - t0
         time.sleep(2.0)  # what is still on its way arrives before anything is counted or closed
         stop.set()
-        spammer.join(5)
+        if spammer.is_alive() or spammer.ident is not None:
+            spammer.join(5)
         alive_at_end = {p: c for p, c in procs.items() if rss(p)}
         launcher_rss1 = rss(view.pid) or 0
         for p in pubs.values():
@@ -268,7 +270,7 @@ def main() -> int:
         log.close()
         view_log.close()
     out = (work / "sim.log").read_text(errors="replace")
-    flags = (" --no-token-spam" if a.no_token_spam else "") + "".join(f" --how {h}" for h in a.how or ())
+    flags = (" --no-token-spam" if a.no_token_spam else "") + (f" --token-role {a.token_role}" if a.token_role != "agent" else "") + "".join(f" --how {h}" for h in a.how or ())
     lines += [f"# python bench/fuzz.py --rate {a.rate:g} --seconds {a.seconds:g} --clients {a.clients} --seed {a.seed}{flags}",
               f"{datetime.now():%Y-%m-%d %H:%M}; {cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}; swarm sim --realtime, "
               f"{a.robots} robots, recorded; swarm view beside it"]  # fmt: skip

@@ -445,3 +445,21 @@ def test_the_page_in_chromium_against_a_live_realtime_sim(procs, tmp_path: Path)
             browser.close()
     sim.send_signal(signal.SIGINT)
     assert sim.wait(60) == 130, sim.output()
+
+
+def test_tokens_under_ever_new_names_cannot_grow_the_view_without_end() -> None:
+    """Found by bench/fuzz.py: a client declaring and undeclaring a token under a new name every 5 ms grew the viewer
+    by 35 MiB in 40 s (every dead process kept, and sent in every frame). The most recent DEAD_PROCS_KEPT dead ones
+    are shown; older ones are forgotten and counted; the living are never forgotten."""
+    from services.view.server import DEAD_PROCS_KEPT
+
+    st = ViewState("s")
+    st.token("swarm/s/r0/alive/agent", True, 0.0)
+    for k in range(3 * DEAD_PROCS_KEPT):
+        st.token(f"swarm/s/fuzz{k}/alive/agent", True, 0.001 * k)
+        st.token(f"swarm/s/fuzz{k}/alive/agent", False, 0.001 * k)
+    health = json.loads(st.frame_for(ClientCursor(beliefs_seen={}), 1.0))["health"]
+    dead = [p for p in health["procs"] if not p[2]]
+    assert len(dead) == DEAD_PROCS_KEPT and health["procs_forgotten"] == 2 * DEAD_PROCS_KEPT
+    assert {p[0] for p in dead} == {f"fuzz{k}" for k in range(2 * DEAD_PROCS_KEPT, 3 * DEAD_PROCS_KEPT)}  # the most recent
+    assert ["r0", "agent", True] in [p[:3] for p in health["procs"]] and health["roles"] == {"agent": 1}

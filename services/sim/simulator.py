@@ -47,6 +47,7 @@ from services.config.scenario import Scenario
 from services.config.zenoh_config import connected
 
 log = logging.getLogger("swarm.simulator")
+TOKEN_EVENTS = 100_000  # liveliness events waiting for the simulator to take them (a full FIFO blocks its producer, losing nothing)
 
 
 def _not_declared(data: bytes) -> None:
@@ -162,6 +163,7 @@ class Simulator:
         self.cmds: queue.Queue[tuple[str, bytes, float]] = queue.Queue()
         self.alive: set[str] = set()
         self._alive_lock = threading.Lock()
+        self._tokens: zenoh.Subscriber | None = None  # the agents' liveliness events, waiting to be taken
         self.stats = {k: 0 for k in ("steps", "twists", "stale_twists", "missing_twists", "deadman_stops", "foreign_twists", "ticks_resent")}
         self.dropped: list[str] = []
         self.unresponsive: dict[str, str] = {}  # lockstep: agents dropped with their token alive -> why
@@ -190,14 +192,18 @@ class Simulator:
             robot, _ = self.keys.parse(str(sample.key_expr))
         except ValueError:
             return
-        with self._alive_lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(robot)  # type: ignore[arg-type]
-            else:
-                self.alive.discard(robot)  # type: ignore[arg-type]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.add(robot)  # type: ignore[arg-type]
+        else:
+            self.alive.discard(robot)  # type: ignore[arg-type]
 
     def alive_agents(self) -> set[str]:
+        """The robots whose agent's token is alive, after every token event that has arrived (taken from the FIFO here,
+        on the caller's thread: no Python callback on Zenoh's threads, which in ``swarm sim`` are the router's)."""
         with self._alive_lock:
+            if self._tokens is not None:
+                while (sample := self._tokens.try_recv()) is not None:
+                    self._on_alive(sample)
             return set(self.alive) & set(self.names)
 
     # --------------------------------------------------------------- publishing
@@ -268,7 +274,11 @@ class Simulator:
             # its own robots' commands only: in a mixed swarm the real robots' twists are the gateways' business
             for n in self.names:
                 stack.enter_context(self.session.declare_subscriber(k.cmd_vel(n), self._on_cmd))
-            stack.enter_context(self.session.liveliness().declare_subscriber(k.every_alive("agent"), self._on_alive, history=True))
+            # a FIFO, not a callback: a flood of token events (a hostile client declaring and undeclaring tokens every
+            # 5 ms) made the callback queue on the GIL inside the router's threads, and ~3 % of every other client's
+            # reliable messages never reached a subscriber (bench/fuzz.py); a FIFO loses no event and blocks only when full
+            self._tokens = stack.enter_context(self.session.liveliness().declare_subscriber(
+                k.every_alive("agent"), zenoh.handlers.FifoChannel(TOKEN_EVENTS), history=True))
             stack.enter_context(self.session.liveliness().declare_token(k.world("simulator")))
             self._stack = stack.pop_all()
         return self

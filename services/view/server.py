@@ -78,6 +78,9 @@ NEW_RUN = 1.0  # [s] a time stamp this far behind the last one starts a new run 
 MAX_SEQ_JUMP = 100_000  # a sequence number this far ahead is a restarted or foreign publisher, not lost messages
 RING_CAPACITY = 65_536  # samples waiting between two drains (3 s of a 64-robot swarm)
 MAX_CLIENTS = 32
+# processes shown dead (their token gone): the most recent this many; older ones are forgotten and counted, so
+# a client that declares and undeclares tokens under new names cannot grow the view and every frame without end
+DEAD_PROCS_KEPT = 256
 ELLIPSE_SIGMA = 2.0
 KINDS = (*ROBOT_KINDS, "clock")
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"), "/index.html": ("index.html", "text/html; charset=utf-8"),
@@ -140,6 +143,8 @@ class ViewState:
         self.rejections = Rejections(logger=log)
         self.robots: dict[str, _Robot] = {}
         self.tokens: dict[tuple[str, str], list[Any]] = {}  # (robot, role) -> [alive, changed at (monotonic)]
+        self._dead: deque[tuple[str, str]] = deque()  # (robot, role) in the order their tokens went
+        self.procs_forgotten = 0  # dead processes dropped from the view past DEAD_PROCS_KEPT
         self.beliefs: dict[str, tuple[int, bytes, int]] = {}  # observer -> (version, JSON list of ellipses, count)
         self.belief_version = 0
         self.messages: Counter[str] = Counter()
@@ -207,6 +212,14 @@ class ViewState:
         if entry is not None and entry[0] == alive:
             return
         self.tokens[(robot, role)] = [alive, now]
+        if not alive:
+            self._dead.append((robot, role))
+            while len(self._dead) > DEAD_PROCS_KEPT:
+                old = self._dead.popleft()
+                entry = self.tokens.get(old)
+                if entry is not None and not entry[0]:  # still dead (not back since): forgotten
+                    del self.tokens[old]
+                    self.procs_forgotten += 1
         if role == "agent" and not alive and robot in self.beliefs:
             self._set_beliefs(robot, b"[]", 0)  # a dead agent believes nothing any more
         self.version += 1
@@ -386,6 +399,7 @@ class ViewState:
             "health": {
                 "roles": dict(sorted(roles.items())),
                 "procs": procs,
+                "procs_forgotten": self.procs_forgotten,
                 "rates": self.rates(now),
                 "received": sum(self.messages.values()),
                 "rejected": sum(self.rejections.counts.values()),
