@@ -593,8 +593,9 @@ class Chaos:
                 ok = False
                 for k in f.keys:
                     ts = np.array(sorted(times.get(f"swarm/{self.swarm}/{k}", [])))
-                    # from 2 s before the fault to the first message 3 s after its end (a gap may outlast the window)
-                    lo, hi = np.searchsorted(ts, f.wall - 2.0), np.searchsorted(ts, end_wall + 3.0) + 1
+                    # from the last message 2 s before the fault to the first message 3 s after its end (a gap may
+                    # outlast the window, or have begun before it: another fault's, such as the recorder's, covering this one)
+                    lo, hi = max(np.searchsorted(ts, f.wall - 2.0) - 1, 0), np.searchsorted(ts, end_wall + 3.0) + 1
                     around = ts[lo:hi]
                     if len(around) < 2 or around[-1] < end_wall or np.diff(around).max() > GAP:
                         ok = True
