@@ -19,11 +19,12 @@ would not).
 3. ``cmd_vel`` put -> ``D`` command at the robot, p50/p99: a gateway against a fake Khepera III that
    stamps each ``D`` line it reads; each twist has a new forward speed, the next one goes out a random
    fraction of a period after the previous one's ``D`` (so twists arrive at a uniform phase of the
-   gateway's period), at ``--odom-rate`` 20 Hz (the default: up to one 50 ms period of waiting is part
-   of the latency) and 200 Hz. Baseline, interleaved: a raw put of a payload of the twist's size from
-   the bench session -> callback on the gateway's session.
+   gateway's period), at ``--odom-rate`` 20 Hz (the default) and 200 Hz. The gateway sends a twist as it
+   arrives (at most one command per ``--min-period``, 2 ms by default), not at its next period: the
+   period's wait is no longer part of the latency. Baseline, interleaved: a raw put of a payload of the
+   twist's size from the bench session -> callback on the gateway's session.
 
-    python bench/real.py [--quick]
+    python bench/real.py [--quick]     (the full run's output: bench/results/real.txt)
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ from services.real.gateways.khepera import Gateway, GatewaySettings
 from services.real.protocols.khepera import twist_to_wheels
 from services.real.protocols.swistrack import NmeaParser, encode_line
 from services.real.trackers.swistrack import SwisTrackMapper, Tracker, TrackerSettings
+
+from procs import cpu_model  # noqa: E402  (bench/procs.py; bench/ is this script's first path)
 
 BLOCK = zenoh.CongestionControl.BLOCK
 RECV_CHUNK = 65536  # what the tracker reads at most per recv
@@ -392,7 +395,7 @@ def main() -> None:
     q = args.quick
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     print(
-        f"machine: {os.cpu_count()} cores, {platform.platform()}, python {platform.python_version()}, "
+        f"machine: {cpu_model()}, {os.cpu_count()} cores, {platform.platform()}, python {platform.python_version()}, "
         f"zenoh {version('eclipse-zenoh')}; {datetime.now():%Y-%m-%d %H:%M}; load average {load}"
     )
     print("one embedded router on loopback, two client sessions; the services, the fakes and the subscribers in threads of this process (one GIL)")
@@ -436,9 +439,13 @@ def main() -> None:
             print(f"       of which put -> the gateway's cmd_vel callback: {stats_ms(g['hop'])}")
             print(
                 f"       baseline raw zenoh {g['size']} B put -> callback, same sessions, interleaved: {stats_ms(g['raw'])}; "
-                f"ratio p50 {p50(g['lat']) / p50(g['raw']):.0f}x; expected wait for the period alone: p50 {0.5e3 / rate:.1f} ms, p99 {0.99e3 / rate:.1f} ms"
+                f"ratio p50 {p50(g['lat']) / p50(g['raw']):.1f}x"
             )
             c = g["counters"]
+            print(
+                f"       D commands {c['speed_commands']}, of which sent on a twist's arrival {c['arrival_commands']}; "
+                f"what waiting for the period would add: p50 {0.5e3 / rate:.1f} ms, p99 {0.99e3 / rate:.1f} ms"
+            )
             if c.get("missing_replies") or c.get("rejected_twists") or c.get("malformed_replies") or c.get("deadman_stops"):
                 print(f"       gateway counters: {c}")
     print("\nall services, sockets and sessions closed")

@@ -338,6 +338,64 @@ def test_a_slow_robot_is_named_in_one_warning_line(rig: Rig) -> None:
     assert "late_replies 0" in slow.output(), slow.output()
 
 
+def lines_since(fake: FakeKhepera, since: float) -> list[tuple[float, str]]:
+    """(monotonic time, command line) of every command the robot read after ``since``."""
+    return [(t, ln) for t, _, ln in list(fake.received) if t > since]
+
+
+@pytest.mark.realtime
+def test_a_twist_goes_to_the_wheels_when_it_arrives_not_at_the_next_period(rig: Rig) -> None:
+    """A twist waited for the next period's D (up to 1/--odom-rate: 25 ms median at 20 Hz). Now it is sent as it
+    arrives. At --odom-rate 1 a twist put 0.2 s after the robot read an R is, by the robot's own log, followed by
+    a D at its speed, then the period's D and R: two D's between two R's where the period alone sends one."""
+    gw = rig.start("--odom-rate", "1", "--cmd-timeout", "2", "--max-accel", "20")
+    wait_for(lambda: sum(ln.startswith("R") for _, _, ln in rig.fake.received) >= 2, 30.0, "two periods")
+    n_r = sum(ln.startswith("R") for _, _, ln in rig.fake.received)
+    wait_for(lambda: sum(ln.startswith("R") for _, _, ln in rig.fake.received) > n_r, 5.0, "the next encoder read")
+    t_r = max(t for t, _, ln in rig.fake.received if ln.startswith("R"))
+    time.sleep(0.2)  # mid-period; and max_accel x 0.2 s since the period's D is a step to any speed: the twist's own
+    t_put = time.monotonic()
+    rig.send(0.1)
+    wait_for(lambda: sum(ln.startswith("R") for _, ln in lines_since(rig.fake, t_r)) >= 1, 5.0, "the period's encoder read")
+    seen = lines_since(rig.fake, t_r)
+    upto = [ln for _, ln in seen[: next(i for i, (_, ln) in enumerate(seen) if ln.startswith("R")) + 1]]
+    target = twist_to_wheels(0.1, 0.0)
+    print(f"after the R at +0, the twist put at +{t_put - t_r:.4f} s; the robot read {[(round(t - t_r, 4), ln) for t, ln in seen[:4]]}")
+    assert upto == [f"D,l{target[0]},l{target[1]}"] * 2 + ["R"], upto
+    assert seen[0][0] - t_put < 0.5  # long before the period's D (1 s after the last): sent on arrival
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=10) == 0, gw.output()
+    assert "arrival_commands 1," in gw.output(), gw.output()
+
+
+@pytest.mark.realtime
+def test_a_burst_of_twists_is_thinned_to_one_command_per_min_period_and_its_latest_twist(rig: Rig) -> None:
+    """Twists at 100 Hz with --min-period 0.3: by the robot's own clock no two D's closer than min_period (less the
+    jitter of its reads), every step within max_accel x the time since the previous command (the twists ask for more),
+    and the robot ends at the burst's last twist, not an earlier one."""
+    gw = rig.start("--odom-rate", "2", "--cmd-timeout", "1", "--min-period", "0.3", "--max-accel", "0.5")
+    wait_for(lambda: len(rig.applied()) >= 1, 30.0, "the gateway's first command")
+    t0 = time.monotonic()
+    u = 0.0
+    for k in range(200):
+        u = 0.123 if k == 199 else 0.25 * (k % 2)  # full and zero in turn, past what the ramp allows; then one of its own
+        rig.send(u)
+        time.sleep(0.01)
+    t_last = time.monotonic()
+    target = twist_to_wheels(u, 0.0)
+    wait_for(lambda: rig.fake.speeds == target, 2.0, f"the last twist's speeds {target}")
+    d = [(t, ln) for t, ln in lines_since(rig.fake, t0) if ln.startswith("D") and t <= t_last + 0.35]
+    gaps = [b[0] - a[0] for a, b in zip(d, d[1:])]
+    log = rig.applied(since=t0 - 1.0)
+    worst = max(s / (0.5 * min(b[0] - a[0], 0.5) * UNITS_PER_M + 1) for s, a, b in zip(steps(log), log, log[1:]))
+    print(f"{len(d)} D's in {t_last - t0 + 0.35:.2f} s for 200 twists; shortest gap {min(gaps):.3f} s; largest step / (max_accel x dt) {worst:.2f}")
+    assert min(gaps) >= 0.3 - 0.05, gaps
+    assert 5 <= len(d) <= (t_last + 0.35 - t0) / 0.3 + 2, d
+    assert 0.9 <= worst <= 1.05  # the limit held and bound; the fake stamps its reads, the gateway its sends: the slack
+    gw.send_signal(signal.SIGINT)
+    assert gw.wait(timeout=10) == 0, gw.output()
+
+
 @pytest.mark.realtime
 def test_a_non_finite_twist_is_counted_and_the_gateway_drives_on(rig: Rig) -> None:
     """A payload with u = NaN is refused (counted in rejected_twists); the next good twist drives the robot."""

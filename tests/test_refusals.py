@@ -507,6 +507,7 @@ def test_the_tracker_refuses_impossible_options_before_it_connects(capsys, args:
         (["--odom-rate", "2"], "odom_rate 2 Hz looks at the 0.5 s deadman less than twice within it"),
         (["--odom-rate", "1000"], "odom_rate"),
         (["--reply-timeout", "3"], "reply_timeout"),
+        (["--min-period", "0.1"], "min_period 0.1 s is longer than the command period of 0.05 s"),
         (["--max-accel", "100"], "max_accel"),
         (["--firmware3", "--units-per-mms", "144"], "--firmware3 or --units-per-mms"),
     ],

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CLIError, add_log_level, add_settings_argument, endpoint, help_default, id_map, positive_float, robot_name, settings_from_args
+from .common import CLIError, add_log_level, add_settings_argument, endpoint, help_default, id_map, nonneg_float, positive_float, robot_name, settings_from_args
 
 NAME = "gateway"
 HELP = "drive a Khepera III from its robot's cmd_vel and publish its encoders as odom (--rab: its range-and-bearing board as obs)"
 DESCRIPTION = (
-    "A TCP client of the robot's serial line (the robot's own server or a serial-to-TCP bridge): every 1/--odom-rate s "
-    "it sends the wheel speeds for the latest twist through the drive model (zero after --cmd-timeout without one: "
-    "deadman; wheel speeds limited to --max-speed with the curvature kept, and each command within --max-accel x the "
-    "time since the previous command), reads the encoders and publishes Odometry. On every connection the first "
+    "A TCP client of the robot's serial line (the robot's own server or a serial-to-TCP bridge): a twist on cmd_vel goes "
+    "to the wheels as it arrives, through the drive model (wheel speeds limited to --max-speed with the curvature kept, "
+    "and each command within --max-accel x the time since the previous command), at most one command per --min-period; "
+    "every 1/--odom-rate s it also sends the wheel speeds (zero after --cmd-timeout without a twist: deadman), reads the "
+    "encoders and publishes Odometry. On every connection the first "
     "command is zero speeds; zero speeds on every exit it can catch (SIGINT, SIGTERM, SIGHUP, SIGQUIT). Reconnects "
     "with backoff; missing and late replies are counted, and a robot that answers later than --reply-timeout is named "
     "in one warning line with the delay measured. Counters every 10 s and at exit. "
@@ -25,7 +26,7 @@ DESCRIPTION = (
 
 # flag dest -> GatewaySettings field (the rest come from --settings or the defaults)
 FIELDS = ("robot", "khepera", "swarm", "axle", "units_per_mms", "left_sign", "right_sign", "max_speed", "max_accel", "cmd_timeout",
-          "odom_rate", "reply_timeout", "status_every")  # fmt: skip
+          "odom_rate", "min_period", "reply_timeout", "status_every")  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"deadman: zero speeds after this long without a twist [s] {help_default(G, 'cmd_timeout')}; at most 5 s")  # fmt: skip
     p.add_argument("--odom-rate", type=positive_float, help=f"commands and encoder reads per second {help_default(G, 'odom_rate')}; 1 to 500, "
                    "and at least two looks at the deadman within --cmd-timeout")  # fmt: skip
+    p.add_argument("--min-period", type=nonneg_float,
+                   help=f"the shortest time between two wheel commands [s] {help_default(G, 'min_period')}: twists that come faster "
+                   "are thinned to their latest; at most 1/--odom-rate")  # fmt: skip
     p.add_argument("--reply-timeout", type=positive_float,
                    help=f"the longest wait for one reply of the robot [s] {help_default(G, 'reply_timeout')}; at most {MAX_REPLY_TIMEOUT:g} s")  # fmt: skip
     p.add_argument("--status-every", type=positive_float, help=f"log the counters every S seconds {help_default(G, 'status_every')}")

@@ -4,10 +4,12 @@ A gateway is a protocol, a link and the drive model: the Khepera III serial prot
 (:mod:`services.real.protocols.khepera`, sans-IO) on a :class:`~services.real.links.tcp.Link` to the
 robot's serial line (the robot's own TCP server or a serial-to-TCP bridge), and every wheel command
 from the one :class:`~services.real.drive.DriveModel` (deadman, velocity and acceleration limits on the
-command's own clock, zero on every exit). Every ``1 / odom_rate`` seconds it sends ``D`` with the
-drive model's wheel speeds, reads the encoders (``R``, 32-bit wrap-around handled) and publishes
-``Odometry`` (measured u and omega over the period and the pose dead-reckoned by the
-:class:`~services.real.drive.Odometer`). On every connection the first command is zero speeds (a robot
+command's own clock, zero on every exit). A twist is sent to the wheels as it arrives: ``D`` with the
+drive model's wheel speeds at once, at most one command per ``min_period`` (a burst of twists is
+thinned to its latest, never queued). Every ``1 / odom_rate`` seconds, twists or none, it sends ``D``
+(the deadman is looked at there: a lost agent's robot stops within a period of ``cmd_timeout``), reads
+the encoders (``R``, 32-bit wrap-around handled) and publishes ``Odometry`` (measured u and omega over
+the period and the pose dead-reckoned by the :class:`~services.real.drive.Odometer`). On every connection the first command is zero speeds (a robot
 keeps its last speeds while its line is down); on every exit it can catch, the last is zero speeds.
 
 A reply that does not come within ``reply_timeout`` is counted (``missing_replies``), never fatal once
@@ -39,8 +41,10 @@ from services.real.protocols.khepera import METRES_PER_TICK, UNITS_PER_MMS, Repl
 
 log = logging.getLogger("swarm.gateway")
 # the gateway's own counters; the link's (reconnects, links_lost) and the drive model's (twists, deadman_stops, ...) join them
-COUNTERS = ("periods", "late_periods", "speed_commands", "odometry", "missing_replies", "late_replies")
+# speed_commands counts every D answered, arrival_commands those sent on a twist's arrival (between two periods)
+COUNTERS = ("periods", "late_periods", "speed_commands", "arrival_commands", "odometry", "missing_replies", "late_replies")
 MAX_REPLY_TIMEOUT = 2.0  # [s] a serial line at 115200 baud answers in milliseconds; seconds mean a broken link
+WAKE_SLICE = 0.05  # [s] the longest the drive loop waits for a twist before it looks at its stop event
 STOP_TIMEOUT = 5.0  # [s] stop_wheels: how long to keep trying a robot whose gateway died
 LATE_NOTE_EVERY = 10.0  # [s] the "replies come late" warning, at most this often
 
@@ -50,12 +54,15 @@ class KheperaOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_fi
 
     The drive's limits (:class:`DriveSettings`); ``units_per_mms`` motor units per mm/s (144.01 before firmware
     3.0, 218.72 from 3.0); ``left_sign``/``right_sign`` for a wheel mounted the other way round; ``odom_rate``
-    [Hz] commands and encoder reads per second; ``reply_timeout`` [s] the longest wait for one reply."""
+    [Hz] periodic commands and encoder reads per second; ``min_period`` [s] the shortest time between two wheel
+    commands (a twist that arrives sooner waits for it); ``reply_timeout`` [s] the longest wait for one reply."""
 
     units_per_mms: Annotated[float, msgspec.Meta(gt=1.0, le=10_000.0)] = UNITS_PER_MMS
     left_sign: Literal[1, -1] = 1
     right_sign: Literal[1, -1] = 1
     odom_rate: Annotated[float, msgspec.Meta(ge=1.0, le=500.0)] = 20.0
+    # 2 ms: about one D and its reply at 115200 baud, so by default a twist waits only for the line
+    min_period: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.002
     reply_timeout: Annotated[float, msgspec.Meta(ge=0.005, le=MAX_REPLY_TIMEOUT)] = 0.2
     status_every: Seconds = 10.0
 
@@ -65,6 +72,12 @@ class KheperaOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_fi
             raise ValueError(
                 f"odom_rate {self.odom_rate:g} Hz looks at the {self.cmd_timeout:g} s deadman less than twice within it: "
                 f"give odom_rate >= {2.0 / self.cmd_timeout:g} Hz or a longer cmd_timeout"
+            )
+        # the period's own command is never held back: a min_period longer than the period would be one in name only
+        if self.min_period > 1.0 / self.odom_rate:
+            raise ValueError(
+                f"min_period {self.min_period:g} s is longer than the command period of {1.0 / self.odom_rate:g} s "
+                f"(odom_rate {self.odom_rate:g} Hz): give min_period <= {1.0 / self.odom_rate:g} s or a lower odom_rate"
             )
 
 
@@ -176,6 +189,7 @@ class Gateway:
         self.odometer = Odometer(s.axle)
         self.malformed = 0
         self._lock = threading.Lock()
+        self._arrived = threading.Event()  # a twist the drive model took since the last command
         self._late_noted = -float("inf")
         self.board: Board | None = None
         self.link: Link | None = None
@@ -184,7 +198,9 @@ class Gateway:
         twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=self.s.robot)
         if twist is not None:
             with self._lock:
-                self.drive.twist(twist.u, twist.omega, time.monotonic())
+                taken = self.drive.twist(twist.u, twist.omega, time.monotonic())
+            if taken:
+                self._arrived.set()  # the drive loop sends it; the serial line is the loop's alone
 
     def _units(self, wheels: tuple[float, float]) -> tuple[int, int]:
         return wheel_units(self.s, wheels)
@@ -234,6 +250,20 @@ class Gateway:
             except OSError:
                 pass
 
+    def _arrival_command(self, link: KheperaLink) -> float:
+        """Send the wheel speeds for the twist that just arrived; returns when the D was sent [monotonic s]."""
+        self._arrived.clear()
+        with self._lock:
+            wheels = self.drive.command(time.monotonic())
+        sent = time.monotonic()
+        if link.ask(set_speeds(*self._units(wheels)), "d") is None:
+            self.stats["missing_replies"] += 1
+            self._note_late(link, "D")
+        else:
+            self.stats["speed_commands"] += 1
+            self.stats["arrival_commands"] += 1
+        return sent
+
     def _note_late(self, link: KheperaLink, what: str) -> None:
         now = time.monotonic()
         if link.late is not None and now - self._late_noted >= LATE_NOTE_EVERY:
@@ -259,18 +289,30 @@ class Gateway:
             raise LinkClosed("no timely reply to the first encoder read")
         ticks = first.values
         t_read = time.monotonic()
-        next_at = t_read
+        next_at = t_read + period
+        last_d = time.monotonic()  # when the last D was sent: commands at least min_period apart
+        gap = self.s.min_period
         while not stop.is_set():
-            next_at += period
-            delay = next_at - time.monotonic()
-            if delay > 0 and stop.wait(delay):
-                return
-            if delay < -period:
+            now = time.monotonic()
+            due = max(next_at, last_d + gap)
+            if now < due:
+                if self._arrived.is_set():
+                    if now >= last_d + gap:
+                        last_d = self._arrival_command(link)
+                        continue
+                    stop.wait(min(last_d + gap, due) - now)  # a twist is pending: held by min_period
+                else:
+                    self._arrived.wait(min(due - now, WAKE_SLICE))
+                continue
+            if now - next_at > period:
                 self.stats["late_periods"] += 1
-                next_at = time.monotonic()  # far behind: no burst of commands to catch up
+                next_at = now  # far behind: no burst of commands to catch up
+            next_at += period
             self.stats["periods"] += 1
+            self._arrived.clear()  # the period's D sends the latest twist
             with self._lock:
                 wheels = self.drive.command(time.monotonic())
+            last_d = time.monotonic()
             if link.ask(set_speeds(*self._units(wheels)), "d") is None:
                 self.stats["missing_replies"] += 1
                 self._note_late(link, "D")
