@@ -58,13 +58,13 @@ experiment: $(STAMP)
 	$(BIN)/swarm experiment fig6b --out out/fig6b --trajectories
 	$(BIN)/swarm experiment fig6c --out out/fig6c --trajectories
 
+# the figures of agent_step, real, bus and agent_host into bench/results.json and bench/results.md (swarm bench),
+# then the benches that print their report only
 bench: $(STAMP)
-	$(BIN)/python bench/agent_step.py
+	$(BIN)/swarm bench
 	$(BIN)/python bench/reproduction.py
 	$(BIN)/python bench/sweep.py
-	$(BIN)/python bench/bus.py
 	$(BIN)/python bench/simulator.py
-	$(BIN)/python bench/agent_host.py
 	$(BIN)/python bench/agent_host.py --realtime
 	$(BIN)/python bench/recorder.py
 	$(BIN)/python bench/real.py

@@ -36,6 +36,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bus import realtime, realtime_scenario  # noqa: E402  (the same swarm as bus.py's real-time figure)
+from figures import figure  # noqa: E402  (bench/figures.py)
+from procs import cpu_model  # noqa: E402  (bench/procs.py)
 
 from agents.core.kinematics import DEFAULT_DT  # noqa: E402
 from services.launch.sim import LaunchSettings, launch  # noqa: E402
@@ -107,7 +109,7 @@ def neighbours(n: int) -> str:
 
 def realtime_figures(sizes: list[int], seconds: float, baseline: bool, per_process: str) -> None:
     """Missed periods at the 64 ms period per swarm size, hosted (K = N/2 unless given) and one process per robot at 64."""
-    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; real time, {seconds:g} s per run", flush=True)
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; real time, {seconds:g} s per run", flush=True)
     rows = []
     for n in sizes:
         print(f"{n} robots: {neighbours(n)}", flush=True)
@@ -124,6 +126,9 @@ def realtime_figures(sizes: list[int], seconds: float, baseline: bool, per_proce
         who = "one process per robot" if k == 1 else f"K = {k}"
         target = f"; target < 1%: {'met' if share < 0.01 else 'MISSED'}" if n == 256 and k > 1 else ""
         print(f"  {n:3d} robots, {who}: {100 * share:.2f}%{target}")
+        if k > 1:
+            figure(f"real time, {n} hosted robots (K = {k}), missed control periods", 100 * share, "%",
+                   target="< 1 %" if n == 256 else "", met=share < 0.01 if n == 256 else None)  # fmt: skip
 
 
 def main() -> None:
@@ -141,7 +146,7 @@ def main() -> None:
         return
     sizes = [int(x) for x in (args.robots or ("32,64" if args.quick else "32,64,128")).split(",")]
     cap = args.cap or (10.0 if args.quick else 30.0)
-    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; cap {cap:g} s per measurement", flush=True)
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {sys.version.split()[0]}, numpy {np.__version__}; cap {cap:g} s per measurement", flush=True)
     rows = []
     for n in sizes:
         print(f"{n} robots: {neighbours(n)}", flush=True)
@@ -163,6 +168,9 @@ def main() -> None:
         verdict = f"; target >= {target:g}: {'met' if rate >= target else 'MISSED'}" if target else ""
         vs = f", one process per robot {base:.1f} ({rate / base:.1f}x)" if base else ""
         print(f"  {n:3d} robots: best K = {k} ({-(-n // k)} processes) {rate:.1f} steps/s = {rate * DEFAULT_DT:.1f}x real time{vs}{verdict}")
+        figure(f"lockstep, {n} hosted robots (best K = {k})", rate, "steps/s", baseline=base, baseline_name="one process per robot",
+               ratio=rate / base if base else None, ratio_name="one process per robot",
+               target=f">= {target:g} steps/s" if target else "", met=rate >= target if target else None)  # fmt: skip
 
 
 if __name__ == "__main__":

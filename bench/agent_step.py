@@ -16,7 +16,7 @@ resampled cloud). The target (within 3x of the floor) is judged against these dr
 draws the prediction's count as float32 ``standard_normal`` instead (what the random walk needs, without
 Box-Muller). Not in the floor: the normals of a cloud restarted from a reading (rare, and not counted).
 
-    python bench/agent_step.py [--repeats N]
+    python bench/agent_step.py [--repeats N] [--quick]
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ from agents.core.belief import Observations
 from agents.core.kinematics import DEFAULT_DT
 from agents.core.range_bearing import RangeBearingNoise
 from agents.core.seeding import agent_generator
+
+from procs import cpu_model  # noqa: E402  (bench/procs.py)
+from figures import figure  # noqa: E402  (bench/figures.py; bench/ is this script's first path)
 
 NOISE = RangeBearingNoise.diagonal(0.5, 0.14)
 P = 512
@@ -156,15 +159,21 @@ def bench_hosted(k: int, steps: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=3000, help="steps per measurement (default 3000)")
+    ap.add_argument("--quick", action="store_true", help="--repeats 600 (a smoke run)")
     args = ap.parse_args()
-    print(f"machine: {platform.machine()}, {platform.processor() or platform.platform()}, python {platform.python_version()}, numpy {np.__version__}")
+    if args.quick:
+        args.repeats = 600
+    print(f"machine: {cpu_model()}, {platform.machine()}, python {platform.python_version()}, numpy {np.__version__}")
     print(f"{'neighbours':>10s} {'readings':>16s} {'ours [us]':>10s} {'loop [us]':>10s} {'speed-up':>8s}  target")
-    for k, target in ((3, 60.0), (50, 500.0)):
+    for k, target, speedup in ((3, 60.0, 3.0), (50, 500.0, 3.5)):
         for mode, label in (("schedule", "0.5 Hz schedule"), ("none", "none this step"), ("one", "one this step")):
             o, b = bench(k, args.repeats if k == 3 else max(300, args.repeats // 5), mode)
-            verdict = f"<= {target:g} us: {'met' if o <= target else 'MISSED'}" if mode == "schedule" else ""
+            verdict = f"<= {target:g} us: {'met' if o <= target else 'MISSED'}; >= {speedup:g}x the loop: {'met' if b / o >= speedup else 'MISSED'}" if mode == "schedule" else ""
             print(f"{k:10d} {label:>16s} {o:10.1f} {b:10.1f} {b / o:7.1f}x  {verdict}")
+            if mode == "schedule":
+                figure(f"one robot's step, {k} neighbours, 0.5 Hz schedule", o, "us", baseline=b, baseline_name="per-neighbour loop",
+                       ratio=b / o, ratio_name="speed-up over the loop", target=f">= {speedup:g}x the loop", met=b / o >= speedup)  # fmt: skip
     print()
     print(f"{HOSTED} hosted robots, one batched step (one generator per row), 0.5 Hz schedule, per robot:")
     print(f"{'neighbours':>10s} {'step [us]':>10s} {'floor [us]':>10s} {'ratio':>6s} {'normals [us]':>12s} {'ratio':>6s} {'resampled':>9s}  target")
@@ -173,6 +182,8 @@ def main() -> None:
         ratio = r["step"] / r["floor"]
         verdict = f"within 3x of the floor: {'met' if ratio <= 3.0 else 'MISSED'}"
         print(f"{k:10d} {r['step']:10.2f} {r['floor']:10.2f} {ratio:5.2f}x {r['normal']:12.2f} {r['step'] / r['normal']:5.2f}x {r['resampled']:9.1f}  {verdict}")
+        figure(f"{HOSTED} hosted robots' step, per robot, {k} neighbours", r["step"], "us", baseline=r["floor"], baseline_name="its random draws alone",
+               ratio=ratio, ratio_name="the floor", target="<= 3x the floor", met=ratio <= 3.0)  # fmt: skip
     print("floor (the target's reference): the numbers the step draws, drawn alone -- per row one call for its")
     print("2 x k x 512 float32 uniforms, one more for its resampling offsets when it resampled; normals: the prediction's")
     print("count as float32 standard_normal, for reference only; resampled: clouds resampled per step, all rows")

@@ -28,6 +28,9 @@ import msgspec
 import numpy as np
 import zenoh
 
+from figures import figure  # noqa: E402  (bench/figures.py; bench/ is this script's first path)
+from procs import cpu_model  # noqa: E402  (bench/procs.py)
+
 from agents.core.kinematics import DEFAULT_DT
 from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, Scenario, WorldSection
@@ -149,7 +152,7 @@ def main() -> None:
     if args.pong:
         pong(args.pong)
         return
-    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}, zenoh {getattr(zenoh, '__version__', '1.x')}")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, python {sys.version.split()[0]}, zenoh {getattr(zenoh, '__version__', '1.x')}")
     raw = raw_round_trip(500 if args.quick else 2000)
     print(f"raw zenoh 64 B round trip through a router (2 hops each way): p50 {np.median(raw) * 1e6:.0f} us, p99 {np.percentile(raw, 99) * 1e6:.0f} us")
     for n, target in ((4, 200), (16, None), (32, 50)):
@@ -160,9 +163,15 @@ def main() -> None:
             f"tick -> twist p50 {np.median(lat) * 1e3:.2f} ms, p99 {np.percentile(lat, 99) * 1e3:.2f} ms "
             f"(raw round trip p50 {np.median(raw) * 1e3:.2f} ms)"
         )
+        figure(f"lockstep, {n} agent processes", rate, "steps/s", target=f">= {target} steps/s" if target else "", met=rate >= target if target else None)
+        if n == 4:
+            tick = float(np.median(lat)) * 1e3
+            figure("lockstep tick -> twist, 4 agent processes, p50", tick, "ms", baseline=float(np.median(raw)) * 1e3, baseline_name="raw Zenoh round trip",
+                   ratio=tick / (float(np.median(raw)) * 1e3), ratio_name="the raw round trip", target="p50 <= 1 ms", met=tick <= 1.0)  # fmt: skip
     for n in (16, 32) if args.quick else (16, 32, 48, 64):
         share, periods, missed = realtime(n, 12.0 if args.quick else 25.0)
         print(f"real time, {n:3d} agent processes at 64 ms: {100 * share:.2f}% missed periods ({missed} of {periods}) {'OK' if share < 0.01 else 'over 1%'}")
+        figure(f"real time, {n} agent processes, missed control periods", 100 * share, "%", target="< 1 %", met=share < 0.01)
 
 
 if __name__ == "__main__":

@@ -56,7 +56,8 @@ from services.real.protocols.khepera import twist_to_wheels
 from services.real.protocols.swistrack import NmeaParser, encode_line
 from services.real.trackers.swistrack import SwisTrackMapper, Tracker, TrackerSettings
 
-from procs import cpu_model  # noqa: E402  (bench/procs.py; bench/ is this script's first path)
+from figures import figure  # noqa: E402  (bench/figures.py; bench/ is this script's first path)
+from procs import cpu_model  # noqa: E402  (bench/procs.py)
 
 BLOCK = zenoh.CongestionControl.BLOCK
 RECV_CHUNK = 65536  # what the tracker reads at most per recv
@@ -408,6 +409,8 @@ def main() -> None:
         print(f"   all 4 poses:            {stats_ms(r['all'])}")
         print(f"   baseline, raw zenoh {r['size']} B put -> callback, same sessions, interleaved: {stats_ms(r['raw'])}")
         print(f"   ratio first pose / raw, p50: {p50(r['first']) / p50(r['raw']):.1f}x; all 4 / raw: {p50(r['all']) / p50(r['raw']):.1f}x")
+        figure("SwisTrack step -> first Pose, p50", p50(r["first"]) * 1e3, "ms", baseline=p50(r["raw"]) * 1e3, baseline_name="raw Zenoh put -> callback",
+               ratio=p50(r["first"]) / p50(r["raw"]), ratio_name="the raw put")  # fmt: skip
         bad = {k: v for k, v in r["counters"].items() if k.startswith("nmea_") and k not in ("nmea_lines", "nmea_frames") and v}
         if bad or r["counters"].get("unknown_ids"):
             print(f"   tracker counters: {r['counters']}")
@@ -442,6 +445,9 @@ def main() -> None:
                 f"ratio p50 {p50(g['lat']) / p50(g['raw']):.1f}x"
             )
             c = g["counters"]
+            figure(f"gateway cmd_vel put -> D, --odom-rate {rate:g}, p50", p50(g["lat"]) * 1e3, "ms", baseline=p50(g["raw"]) * 1e3,
+                   baseline_name="raw Zenoh put -> callback", ratio=p50(g["lat"]) / p50(g["raw"]), ratio_name="the raw put",
+                   target="p50 <= 2 ms", met=p50(g["lat"]) * 1e3 <= 2.0)  # fmt: skip
             print(
                 f"       D commands {c['speed_commands']}, of which sent on a twist's arrival {c['arrival_commands']}; "
                 f"what waiting for the period would add: p50 {0.5e3 / rate:.1f} ms, p99 {0.99e3 / rate:.1f} ms"

@@ -52,6 +52,7 @@ COMMANDS = (
     "certs",
     "secure_config",
     "schema",
+    "bench",
 )
 
 

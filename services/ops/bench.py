@@ -1,0 +1,264 @@
+"""``swarm bench``: every benchmark (or a named subset) in one run, its figures in ``bench/results.json`` and
+the markdown tables of ``bench/results.md``, each figure beside its baseline and target, under the machine it
+was measured on.
+
+A benchmark is a script ``bench/<name>.py`` of the project's checkout; each one prints its report and, through
+``bench/figures.py``, appends its headline figures as JSON lines to the file named in ``SWARM_BENCH_FIGURES``.
+This runner starts each as a fresh interpreter (``--quick`` passed on when asked), streams its report to the
+terminal and to ``<out>/runs/<name>.txt``, and collects the figures. ``results.json`` holds one run per machine
+and mode (CPU model, cores and quick or full): a new run replaces that machine's previous one and keeps the
+others', so an AMD and an Intel figure sit side by side in the tables.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import IO, Any
+
+# name -> what it measures; the order they run in. The quick set runs in about two minutes on 2 cores.
+BENCHES = {
+    "agent_step": "one robot's filter + control step vs the per-neighbour loop; 64 hosted robots vs the random-number floor",
+    "real": "SwisTrack step -> pose, tracker throughput, gateway cmd_vel -> D, each beside a raw Zenoh put",
+    "bus": "lockstep steps/s and tick -> twist beside a raw Zenoh round trip; missed periods in real time",
+    "agent_host": "hosted lockstep at 32/64(/128) robots beside one process per robot",
+}
+QUICK = ("agent_step", "real", "bus")
+VERSIONS = ("numpy", "eclipse-zenoh", "msgspec", "mcap", "filterpy")
+
+
+class BenchError(Exception):
+    """A bench that cannot be run as asked (an unknown name, no bench/ directory)."""
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """Which benches (names of :data:`BENCHES`; empty: all, or :data:`QUICK` with ``quick``), where the scripts
+    are, where the results go, and the seconds after which one bench is stopped."""
+
+    names: tuple[str, ...] = ()
+    quick: bool = False
+    bench_dir: Path = Path("bench")
+    out: Path = Path("bench")
+    timeout: float = 3600.0
+    strict: bool = False  # a missed target makes the exit status 1
+    extra: dict[str, tuple[str, ...]] = field(default_factory=dict)  # name -> more arguments for that bench
+
+
+def simd_level(flags: set[str]) -> str:
+    """The widest x86 vector extension of a CPU's ``/proc/cpuinfo`` flags (what numpy's kernels can use)."""
+    for flag, name in (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4.2")):
+        if flag in flags:
+            return name
+    return "baseline" if flags else "unknown"
+
+
+def machine() -> dict[str, Any]:
+    """This machine as a figure names it: CPU model, SIMD level, cores, OS, Python and the libraries' versions."""
+    model, flags = platform.processor() or "unknown CPU", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model == (platform.processor() or "unknown CPU"):
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    versions = {}
+    for pkg in VERSIONS:
+        try:
+            versions[pkg] = version(pkg)
+        except PackageNotFoundError:
+            versions[pkg] = None
+    return {"cpu": model, "simd": simd_level(flags), "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "versions": versions}  # fmt: skip
+
+
+def machine_line(m: dict[str, Any]) -> str:
+    v = m["versions"]
+    return (f"{m['cpu']} ({m['simd']}), {m['cores']} cores; Python {m['python']}, numpy {v.get('numpy')}, "
+            f"zenoh {v.get('eclipse-zenoh')}")  # fmt: skip
+
+
+def selected(s: BenchSettings) -> list[str]:
+    names = list(s.names) or list(QUICK if s.quick else BENCHES)
+    unknown = [n for n in names if n not in BENCHES]
+    if unknown:
+        raise BenchError(f"no bench named {', '.join(map(repr, unknown))}: the benches are {', '.join(BENCHES)}")
+    missing = [n for n in names if not (s.bench_dir / f"{n}.py").is_file()]
+    if missing:
+        raise BenchError(f"{s.bench_dir}/{missing[0]}.py not found: run swarm bench from the project's checkout (or give --bench-dir)")
+    return names
+
+
+def run_one(s: BenchSettings, name: str, log: IO[str], echo: IO[str]) -> dict[str, Any]:
+    """Run ``bench/<name>.py``: its report to ``log`` and ``echo`` line by line; its figures, exit status and wall time."""
+    args = [sys.executable, str(s.bench_dir / f"{name}.py"), *(["--quick"] if s.quick else []), *s.extra.get(name, ())]
+    with tempfile.TemporaryDirectory(prefix="swarm-bench-") as tmp:
+        figures_file = Path(tmp) / "figures.jsonl"
+        env = {**os.environ, "SWARM_BENCH_FIGURES": str(figures_file), "PYTHONUNBUFFERED": "1"}
+        t0 = time.monotonic()
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
+        assert proc.stdout is not None
+        timer_done = [False]
+
+        def kill() -> None:
+            timer_done[0] = True
+            try:
+                os.killpg(proc.pid, 9)
+            except ProcessLookupError:
+                pass
+
+        timer = threading.Timer(s.timeout, kill)
+        timer.daemon = True
+        timer.start()
+        try:
+            for line in proc.stdout:
+                log.write(line)
+                echo.write(f"  {name}: {line}")
+                echo.flush()
+            rc = proc.wait()
+        except BaseException:
+            kill()  # Ctrl-C: nothing of the bench is left running
+            proc.wait()
+            raise
+        finally:
+            timer.cancel()
+        wall = time.monotonic() - t0
+        figures = []
+        bad = 0
+        if figures_file.exists():
+            for line in figures_file.read_text().splitlines():
+                try:
+                    figures.append(json.loads(line))
+                except json.JSONDecodeError:
+                    bad += 1
+    return {"name": name, "rc": rc, "timed_out": timer_done[0], "wall_s": round(wall, 1), "figures": figures, "bad_figure_lines": bad,
+            "args": args[1:]}  # fmt: skip
+
+
+def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
+    """Run the benches, write ``results.json`` and ``results.md`` under ``s.out``; 1 when a bench failed or
+    printed no figures (or, ``strict``, missed a target), else 0."""
+    names = selected(s)
+    m = machine()
+    started = datetime.now(timezone.utc)
+    echo.write(f"swarm bench: {', '.join(names)} ({'quick' if s.quick else 'full'}) on {machine_line(m)}\n")
+    runs_dir = s.out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    benches = []
+    for name in names:
+        echo.write(f"[{len(benches) + 1}/{len(names)}] {name}: {BENCHES[name]}\n")
+        echo.flush()
+        with open(runs_dir / f"{name}{'-quick' if s.quick else ''}.txt", "w", encoding="utf-8") as log:
+            b = run_one(s, name, log, echo)
+        benches.append(b)
+        echo.write(f"[{len(benches)}/{len(names)}] {name}: exit {b['rc']}, {len(b['figures'])} figures, {b['wall_s']:.0f} s\n")
+    this = {"machine": m, "mode": "quick" if s.quick else "full", "date": started.strftime("%Y-%m-%d %H:%M UTC"), "benches": benches}
+    path = s.out / "results.json"
+    runs = []
+    for r in load_runs(path):
+        if (r["machine"]["cpu"], r["machine"]["cores"], r["mode"]) != (m["cpu"], m["cores"], this["mode"]):
+            runs.append(r)
+        else:  # this machine's previous run: a subset replaces only its own benches in it
+            this["benches"] = [b for b in r["benches"] if b["name"] not in names] + benches
+    runs.append(this)
+    path.write_text(json.dumps({"runs": runs}, indent=1) + "\n", encoding="utf-8")
+    (s.out / "results.md").write_text(tables(runs), encoding="utf-8")
+    failed = [b["name"] for b in benches if b["rc"] != 0 or not b["figures"] or b["bad_figure_lines"]]
+    missed = [f"{b['name']}: {f['name']}" for b in benches for f in b["figures"] if f.get("met") is False]
+    echo.write(summary(this))
+    echo.write(f"wrote {path} and {s.out / 'results.md'}; reports in {runs_dir}\n")
+    for b in benches:
+        if b["rc"] != 0:
+            why = "stopped after the --timeout" if b["timed_out"] else f"exit status {b['rc']}"
+            echo.write(f"FAILED {b['name']}: {why} (its report: {runs_dir / (b['name'] + ('-quick' if s.quick else '') + '.txt')})\n")
+        elif not b["figures"]:
+            echo.write(f"FAILED {b['name']}: it printed no figures\n")
+    if missed:
+        echo.write(f"targets missed ({len(missed)}): " + "; ".join(missed) + "\n")
+    return 1 if failed or (s.strict and missed) else 0
+
+
+def load_runs(path: Path) -> list[dict[str, Any]]:
+    """The runs of an earlier results.json; none when there is none (an unreadable one is kept aside, not lost)."""
+    if not path.exists():
+        return []
+    try:
+        runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
+        assert isinstance(runs, list)
+        return runs
+    except (ValueError, KeyError, TypeError, AssertionError):
+        aside = path.with_suffix(f".unreadable-{int(time.time())}.json")
+        path.rename(aside)
+        return []
+
+
+def _fmt(v: float | None, unit: str = "") -> str:
+    if v is None:
+        return "—"
+    text = f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+    return f"{text} {unit}".strip()
+
+
+def verdict(f: dict[str, Any]) -> str:
+    if f.get("met") is None:
+        return ""
+    return "met" if f["met"] else "**missed**"
+
+
+def summary(run: dict[str, Any]) -> str:
+    lines = [f"\n{machine_line(run['machine'])}; {run['date']}; {run['mode']}\n"]
+    for b in run["benches"]:
+        for f in b["figures"]:
+            base = f" (baseline {_fmt(f['baseline'], f['unit'])}: {f['baseline_name']})" if f.get("baseline") is not None else ""
+            ratio = f"; {f['ratio']:.2f}x {f['ratio_name']}" if f.get("ratio") is not None else ""
+            target = f"; target {f['target']}: {'met' if f['met'] else 'MISSED'}" if f.get("met") is not None else ""
+            lines.append(f"  {b['name']:10s} {f['name']}: {_fmt(f['value'], f['unit'])}{base}{ratio}{target}\n")
+    return "".join(lines)
+
+
+def tables(runs: list[dict[str, Any]]) -> str:
+    """The markdown the docs include: per bench, a row per figure and a column per machine run."""
+    out = ["<!-- written by swarm bench from bench/results.json: do not edit; run swarm bench -->\n\n",
+           "Each figure beside its baseline measured in the same run, one column pair per machine:\n\n"]
+    for i, r in enumerate(runs, 1):
+        out.append(f"- **[{i}]** {machine_line(r['machine'])}; {r['machine']['platform']}; {r['date']}; {r['mode']} run\n")
+    names = [n for n in BENCHES if any(b["name"] == n for r in runs for b in r["benches"])]
+    for name in names:
+        out.append(f"\n**`bench/{name}.py`** — {BENCHES[name]}\n\n")
+        rows: dict[str, dict[str, Any]] = {}
+        for r in runs:
+            for b in r["benches"]:
+                if b["name"] == name:
+                    for f in b["figures"]:
+                        rows.setdefault(f["name"], {"target": f.get("target", "")})
+        cols = [i for i, r in enumerate(runs, 1) if any(b["name"] == name for b in r["benches"])]
+        out.append("| figure | target | " + " | ".join(f"[{i}] value (baseline; ratio) | [{i}] verdict" for i in cols) + " |\n")
+        out.append("|---|---|" + "---|---|" * len(cols) + "\n")
+        for fname, row in rows.items():
+            cells = []
+            for i in cols:
+                f = next((f for b in runs[i - 1]["benches"] if b["name"] == name for f in b["figures"] if f["name"] == fname), None)
+                if f is None:
+                    cells += ["", ""]
+                    continue
+                extra = []
+                if f.get("baseline") is not None:
+                    extra.append(f"{f['baseline_name']} {_fmt(f['baseline'], f['unit'])}")
+                if f.get("ratio") is not None:
+                    extra.append(f"{f['ratio']:.2f}x {f['ratio_name']}")
+                cells += [_fmt(f["value"], f["unit"]) + (f" ({'; '.join(extra)})" if extra else ""), verdict(f)]
+            out.append(f"| {fname} | {row['target']} | " + " | ".join(cells) + " |\n")
+    return "".join(out)
