@@ -29,6 +29,10 @@ markdown_extensions:
       permalink: true
   - pymdownx.superfences
   - pymdownx.details
+  # docs/benchmarks.md includes bench/results.md, the tables swarm bench writes (a missing file fails the build)
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true
 validation:
   omitted_files: warn
   absolute_links: warn

@@ -4,7 +4,8 @@
    a pong process, both peers of an embedded router (the topology of ``swarm sim`` up to 16 agent
    processes; more are the router's clients: ``services.launch.sim.agent_mode_for``).
 2. Lockstep steps per second with 4, 16 and 32 agent processes (Bayesian, 512 particles).
-3. Tick published -> twist received latency, p50 and p99 (each agent's whole step included).
+3. Tick published -> twist received latency, p50 and p99 (each agent's whole step included); the same with
+   2 agent processes (one per core on 2 cores), to tell the step and the hops from the cores 4 agents share.
 4. Real time: agent processes at the 64 ms period, range-limited graph, and the share of missed
    periods once every agent is up.
 
@@ -168,6 +169,15 @@ def main() -> None:
             tick = float(np.median(lat)) * 1e3
             figure("lockstep tick -> twist, 4 agent processes, p50", tick, "ms", baseline=float(np.median(raw)) * 1e3, baseline_name="raw Zenoh round trip",
                    ratio=tick / (float(np.median(raw)) * 1e3), ratio_name="the raw round trip", target="p50 <= 1 ms", met=tick <= 1.0)  # fmt: skip
+    # where the 4-agent tick goes: the same tick with fewer agents sharing the 2 cores (the step and the hops stay)
+    alone = {}
+    for n in (2,):  # (a swarm has at least 2 robots)
+        rate, lat = lockstep(n, 150 if args.quick else 400)
+        alone[n] = float(np.median(lat)) * 1e3
+        print(f"lockstep, {n:2d} agent processes: {rate:6.1f} steps/s; tick -> twist p50 {alone[n]:.2f} ms, "
+              f"p99 {np.percentile(lat, 99) * 1e3:.2f} ms (one agent per core: the tick without two more agents' steps on {os.cpu_count()} cores)")  # fmt: skip
+        figure(f"lockstep tick -> twist, {n} agent processes, p50", alone[n], "ms", baseline=float(np.median(raw)) * 1e3,
+               baseline_name="raw Zenoh round trip", ratio=alone[n] / (float(np.median(raw)) * 1e3), ratio_name="the raw round trip")  # fmt: skip
     for n in (16, 32) if args.quick else (16, 32, 48, 64):
         share, periods, missed = realtime(n, 12.0 if args.quick else 25.0)
         print(f"real time, {n:3d} agent processes at 64 ms: {100 * share:.2f}% missed periods ({missed} of {periods}) {'OK' if share < 0.01 else 'over 1%'}")

@@ -105,6 +105,7 @@ def selected(s: BenchSettings) -> list[str]:
 def run_one(s: BenchSettings, name: str, log: IO[str], echo: IO[str]) -> dict[str, Any]:
     """Run ``bench/<name>.py``: its report to ``log`` and ``echo`` line by line; its figures, exit status and wall time."""
     args = [sys.executable, str(s.bench_dir / f"{name}.py"), *(["--quick"] if s.quick else []), *s.extra.get(name, ())]
+    date = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     with tempfile.TemporaryDirectory(prefix="swarm-bench-") as tmp:
         figures_file = Path(tmp) / "figures.jsonl"
         env = {**os.environ, "SWARM_BENCH_FIGURES": str(figures_file), "PYTHONUNBUFFERED": "1"}
@@ -144,8 +145,8 @@ def run_one(s: BenchSettings, name: str, log: IO[str], echo: IO[str]) -> dict[st
                     figures.append(json.loads(line))
                 except json.JSONDecodeError:
                     bad += 1
-    return {"name": name, "rc": rc, "timed_out": timer_done[0], "wall_s": round(wall, 1), "figures": figures, "bad_figure_lines": bad,
-            "args": args[1:]}  # fmt: skip
+    return {"name": name, "date": date, "rc": rc, "timed_out": timer_done[0], "wall_s": round(wall, 1), "figures": figures,
+            "bad_figure_lines": bad, "args": args[1:]}  # fmt: skip
 
 
 def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
@@ -234,7 +235,9 @@ def tables(runs: list[dict[str, Any]]) -> str:
     out = ["<!-- written by swarm bench from bench/results.json: do not edit; run swarm bench -->\n\n",
            "Each figure beside its baseline measured in the same run, one column pair per machine:\n\n"]
     for i, r in enumerate(runs, 1):
-        out.append(f"- **[{i}]** {machine_line(r['machine'])}; {r['machine']['platform']}; {r['date']}; {r['mode']} run\n")
+        dates = sorted(b.get("date", r["date"]) for b in r["benches"]) or [r["date"]]
+        when = dates[0] if dates[0] == dates[-1] else f"{dates[0]} to {dates[-1]}"
+        out.append(f"- **[{i}]** {machine_line(r['machine'])}; {r['machine']['platform']}; {when}; {r['mode']} run\n")
     names = [n for n in BENCHES if any(b["name"] == n for r in runs for b in r["benches"])]
     for name in names:
         out.append(f"\n**`bench/{name}.py`** — {BENCHES[name]}\n\n")
