@@ -127,7 +127,7 @@ def realtime_figures(sizes: list[int], seconds: float, baseline: bool, per_proce
         target = f"; target < 1%: {'met' if share < 0.01 else 'MISSED'}" if n == 256 and k > 1 else ""
         print(f"  {n:3d} robots, {who}: {100 * share:.2f}%{target}")
         if k > 1:
-            figure(f"real time, {n} hosted robots (K = {k}), missed control periods", 100 * share, "%",
+            figure(f"real time, {n} hosted robots, {-(-n // k)} processes, missed control periods", 100 * share, "%",
                    target="< 1 %" if n == 256 else "", met=share < 0.01 if n == 256 else None)  # fmt: skip
 
 
@@ -168,7 +168,7 @@ def main() -> None:
         verdict = f"; target >= {target:g}: {'met' if rate >= target else 'MISSED'}" if target else ""
         vs = f", one process per robot {base:.1f} ({rate / base:.1f}x)" if base else ""
         print(f"  {n:3d} robots: best K = {k} ({-(-n // k)} processes) {rate:.1f} steps/s = {rate * DEFAULT_DT:.1f}x real time{vs}{verdict}")
-        figure(f"lockstep, {n} hosted robots (best K = {k})", rate, "steps/s", baseline=base, baseline_name="one process per robot",
+        figure(f"lockstep, {n} hosted robots, the best K of N, N/2, N/4", rate, "steps/s", baseline=base, baseline_name="one process per robot",
                ratio=rate / base if base else None, ratio_name="one process per robot",
                target=f">= {target:g} steps/s" if target else "", met=rate >= target if target else None)  # fmt: skip
 
