@@ -50,7 +50,7 @@ def test_the_runner_collects_figures_says_which_bench_failed_and_keeps_every_rep
                          cwd=tmp_path, timeout=120)  # fmt: skip
     print(res.stdout[-1500:])
     assert res.returncode == 1, res.stdout + res.stderr  # real.py exited 3
-    assert "FAILED real: exit status 3" in res.stdout
+    assert "FAILED real: exit status 3 (its report: " in res.stdout and (d / "runs" / "real-quick.failed.txt").exists()
     assert "targets missed (2)" in res.stdout and "agent_step: hosted, per robot" in res.stdout
     assert "  agent_step: quick" in res.stdout  # its report streamed, --quick passed on
     assert (d / "runs" / "agent_step-quick.txt").read_text().splitlines() == ["measuring", "quick"]
@@ -60,7 +60,7 @@ def test_the_runner_collects_figures_says_which_bench_failed_and_keeps_every_rep
     assert m["cores"] >= 1 and m["cpu"] and m["simd"] in ("AVX-512", "AVX2", "AVX", "SSE4.2", "baseline", "unknown")
     assert m["versions"]["numpy"] and run["mode"] == "quick"
     good, bad = run["benches"]
-    assert (good["name"], good["rc"], bad["name"], bad["rc"]) == ("agent_step", 0, "real", 3)
+    assert (good["name"], good["rc"], good["ok"], bad["name"], bad["rc"], bad["ok"]) == ("agent_step", 0, True, "real", 3, False)
     assert [f["name"] for f in good["figures"]] == ["step, 3 neighbours", "hosted, per robot", "no target"]
     assert good["figures"][2]["value"] is None  # NaN is not JSON: an unmeasured figure is null
     md = (d / "results.md").read_text()
@@ -77,12 +77,18 @@ def test_a_second_run_replaces_its_machines_benches_and_keeps_another_machines(t
     with open(log, "w") as echo:
         assert runner.run(s, echo) == 0
         assert runner.run(BenchSettings(names=("agent_step", "real"), bench_dir=d, out=out), echo) == 1
+        first = (out / "runs" / "agent_step.txt").read_text()
+        (d / "agent_step.py").write_text("raise SystemExit(5)\n")  # agent_step now fails: its good figures stay
+        assert runner.run(s, echo) == 1
+        assert (out / "runs" / "agent_step.txt").read_text() == first and (out / "runs" / "agent_step.failed.txt").exists()
+        (d / "agent_step.py").write_text(GOOD)
         real = runner.machine()
         monkeypatch.setattr(runner, "machine", lambda: {**real, "cpu": "Intel(R) Xeon(R) Test CPU", "simd": "AVX-512"})
         assert runner.run(s, echo) == 0
     runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [b["rc"] for b in runs[0]["benches"]] == [0, 3]  # agent_step's good run, real's failure (it has no good one)
     assert [(r["machine"]["cpu"], [b["name"] for b in r["benches"]]) for r in runs] == [
-        (real["cpu"], ["agent_step", "real"]),  # the same machine and mode: one run, its benches replaced
+        (real["cpu"], ["agent_step", "real"]),  # the same machine and mode: one run, its benches replaced (good ones kept)
         ("Intel(R) Xeon(R) Test CPU", ["agent_step"]),  # another machine: beside it
     ]
     md = (out / "results.md").read_text()

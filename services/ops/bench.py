@@ -159,11 +159,17 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     runs_dir = s.out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     benches = []
+    reports: dict[str, Path] = {}
     for name in names:
         echo.write(f"[{len(benches) + 1}/{len(names)}] {name}: {BENCHES[name]}\n")
         echo.flush()
-        with open(runs_dir / f"{name}{'-quick' if s.quick else ''}.txt", "w", encoding="utf-8") as log:
+        report = runs_dir / f"{name}{'-quick' if s.quick else ''}.txt"
+        partial = report.with_suffix(".partial.txt")
+        with open(partial, "w", encoding="utf-8") as log:
             b = run_one(s, name, log, echo)
+        b["ok"] = b["rc"] == 0 and bool(b["figures"]) and not b["bad_figure_lines"]
+        # a failed run's report is kept beside the last good one, never over it
+        reports[name] = partial.replace(report if b["ok"] else report.with_suffix(".failed.txt"))
         benches.append(b)
         echo.write(f"[{len(benches)}/{len(names)}] {name}: exit {b['rc']}, {len(b['figures'])} figures, {b['wall_s']:.0f} s\n")
     this = {"machine": m, "mode": "quick" if s.quick else "full", "date": started.strftime("%Y-%m-%d %H:%M UTC"), "benches": benches}
@@ -172,21 +178,29 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     for r in load_runs(path):
         if (r["machine"]["cpu"], r["machine"]["cores"], r["mode"]) != (m["cpu"], m["cores"], this["mode"]):
             runs.append(r)
-        else:  # this machine's previous run: a subset replaces only its own benches in it
-            this["benches"] = [b for b in r["benches"] if b["name"] not in names] + benches
+            continue
+        # this machine's previous run: a subset replaces only its own benches in it, and a failed bench does not
+        # replace that bench's last good figures (the failure is said below and its report kept)
+        ran_ok = {b["name"] for b in benches if b["ok"]}
+        kept = [b for b in r["benches"] if b["name"] not in ran_ok and (b["name"] not in names or b.get("ok", True))]
+        kept_names = {b["name"] for b in kept}
+        this["benches"] = kept + [b for b in benches if b["ok"] or b["name"] not in kept_names]
+    this["benches"].sort(key=lambda b: list(BENCHES).index(b["name"]))
     runs.append(this)
     path.write_text(json.dumps({"runs": runs}, indent=1) + "\n", encoding="utf-8")
     (s.out / "results.md").write_text(tables(runs), encoding="utf-8")
-    failed = [b["name"] for b in benches if b["rc"] != 0 or not b["figures"] or b["bad_figure_lines"]]
+    failed = [b["name"] for b in benches if not b["ok"]]
     missed = [f"{b['name']}: {f['name']}" for b in benches for f in b["figures"] if f.get("met") is False]
-    echo.write(summary(this))
+    echo.write(summary({**this, "benches": benches}))
     echo.write(f"wrote {path} and {s.out / 'results.md'}; reports in {runs_dir}\n")
     for b in benches:
+        if b["ok"]:
+            continue
         if b["rc"] != 0:
             why = "stopped after the --timeout" if b["timed_out"] else f"exit status {b['rc']}"
-            echo.write(f"FAILED {b['name']}: {why} (its report: {runs_dir / (b['name'] + ('-quick' if s.quick else '') + '.txt')})\n")
-        elif not b["figures"]:
-            echo.write(f"FAILED {b['name']}: it printed no figures\n")
+        else:
+            why = "it printed no figures" if not b["figures"] else f"{b['bad_figure_lines']} unreadable figure lines"
+        echo.write(f"FAILED {b['name']}: {why} (its report: {reports[b['name']]}; the table keeps its last good figures, if any)\n")
     if missed:
         echo.write(f"targets missed ({len(missed)}): " + "; ".join(missed) + "\n")
     return 1 if failed or (s.strict and missed) else 0
