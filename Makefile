@@ -15,8 +15,11 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q -e '.[test]'
+# the compiled kernel's cargo build directory is kept outside the clone too (a fresh clone rebuilds only this crate)
+KERNEL_SRC := agents/core/kernel_rs/Cargo.toml agents/core/kernel_rs/Cargo.lock $(wildcard agents/core/kernel_rs/src/*.rs)
+$(STAMP): pyproject.toml $(KERNEL_SRC) | $(BIN)/python
+	CARGO_TARGET_DIR=$(CACHE)/kernel-target PATH="$(dir $(CARGO)):$$PATH" $(BIN)/pip install -q -e '.[test]'
+	@$(BIN)/python -c "from agents.core import kernel; print('particle filter:', kernel.describe())"
 	touch $(STAMP)
 
 sim: $(STAMP)

@@ -102,7 +102,9 @@ mkdir -p "$OUT/wheels" "$OUT/project"
 cp -l "$deps"/run/*.whl "$OUT/wheels"/ 2>/dev/null || cp "$deps"/run/*.whl "$OUT/wheels"/
 # zip entries dated by the last commit, not by the clock
 export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$(git -C "$ROOT" log -1 --format=%ct 2>/dev/null || echo 315532800)}
-"${pip[@]}" wheel --quiet --no-deps --no-index --find-links "$deps/build" --wheel-dir "$OUT/project" "$src"
+# the compiled kernel's cargo build directory (the project's wheel holds agents.core._kernel, built with cargo where
+# there is one): kept in the cache, so that an image build recompiles only what changed
+CARGO_TARGET_DIR=$CACHE/kernel-target-wheel "${pip[@]}" wheel --quiet --no-deps --no-index --find-links "$deps/build" --wheel-dir "$OUT/project" "$src"
 # plugin packages (a lab's own controllers): wheels for the image to install beside the project
 rm -rf "$OUT/extra"
 mkdir -p "$OUT/extra"

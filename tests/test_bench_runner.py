@@ -83,7 +83,7 @@ def test_a_second_run_replaces_its_machines_benches_and_keeps_another_machines(t
         assert (out / "runs" / "agent_step.txt").read_text() == first and (out / "runs" / "agent_step.failed.txt").exists()
         (d / "agent_step.py").write_text(GOOD)
         real = runner.machine()
-        monkeypatch.setattr(runner, "machine", lambda: {**real, "cpu": "Intel(R) Xeon(R) Test CPU", "simd": "AVX-512"})
+        monkeypatch.setattr(runner, "machine", lambda kernel=None: {**real, "cpu": "Intel(R) Xeon(R) Test CPU", "simd": "AVX-512"})
         assert runner.run(s, echo) == 0
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [b["rc"] for b in runs[0]["benches"]] == [0, 3]  # agent_step's good run, real's failure (it has no good one)

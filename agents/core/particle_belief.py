@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .belief import BeliefSummary, Moments, Observations
 from .estimator import Estimator
+from . import kernel as _kernels
 from .geometry import local_rotation, odom_to_relative_stacked, relative_to_odom, rotate_pairs_to_local, rotate_to_local
 from .range_bearing import RangeBearingNoise
 from .resampling import SCHEMES, effective_sample_size
@@ -263,7 +264,9 @@ class ParticleBelief(Estimator):
         resample_threshold: float = DEFAULT_RESAMPLE_THRESHOLD,
         resampling: str = "systematic",
         max_obs_age: float | None = None,
+        kernel: str | None = None,
     ) -> None:
+        """kernel: ``numpy`` or ``compiled`` (see :mod:`agents.core.kernel`); None: ``$SWARM_KERNEL``, else numpy."""
         super().__init__(max_obs_age)
         if int(n_particles) < 1:
             raise ValueError(f"particles must be >= 1, got {n_particles}")
@@ -279,6 +282,7 @@ class ParticleBelief(Estimator):
         self.resample_threshold = float(resample_threshold)
         self.resampling = resampling
         self._resample = SCHEMES[resampling]
+        self._kernel = _kernels.selected(kernel)
 
     def init_state(self, n_agents: int, n_slots: int) -> ParticleState:
         shape = (n_agents, n_slots, self.n_particles)
@@ -301,6 +305,11 @@ class ParticleBelief(Estimator):
         scale = np.float32(-2.0 * sigma * sigma)
         walk, blocks = state.blocks().walk()
         rng.random(dtype=np.float32, out=walk)  # the x half, then the y half (as isotropic_gaussian_2d)
+        if self._kernel is not None:
+            q = state.q
+            _, a, k, p = q.shape
+            self._kernel.walk(q.reshape(2, a, k * p), walk.reshape(2, a, k * p), np.full(a, scale, np.float32))
+            return
         for out, u, phi, rho, q in blocks:  # Box-Muller and the move, block by block while it is in cache
             _box_muller(out, u, phi, rho, scale)
             q += out
@@ -344,6 +353,10 @@ class ParticleBelief(Estimator):
                     if w:
                         rngs[i].random(dtype=np.float32, out=d[j, 0, :w])
                         rngs[i].random(dtype=np.float32, out=d[j, 1, :w])
+            if self._kernel is not None:
+                # d's halves as (2, n, K*P) views (no copy: K and P are contiguous); a row with scale 0 is not moved
+                self._kernel.walk(q[:, a0:a1].reshape(2, n, k * p), d.transpose(1, 0, 2, 3).reshape(2, n, k * p), scale[a0:a1, 0, 0])
+                continue
             out = noise[:, :n]
             _box_muller_into(d[:, 0], d[:, 1], out, out[0], out[1], r[:n], scale[a0:a1])
             if all(sub):
@@ -423,6 +436,11 @@ class ParticleBelief(Estimator):
     def _local_unit(self, state: ParticleState, odom: NDArray) -> NDArray:
         """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K) float32:
         mean dx, mean dy, mean unit x, mean unit y. Computed block by block of rows (see :data:`BLOCK_PARTICLES`)."""
+        if self._kernel is not None and state.w.size:
+            q = state.q
+            _, a, k, p = q.shape
+            o3 = np.ascontiguousarray(odom[:, :2].T, np.float32)[:, :, None]  # (2, A, 1)
+            return self._kernel.local_sums(q.reshape(2, a * k, p), state.w.reshape(1, a * k, p), o3, k).reshape(4, a, k)
         b = state.blocks()
         o = odom.astype(np.float32)[:, :2].T[:, :, None, None]  # (2, A, 1, 1): the robot's position
         if len(b.local) == 1:

@@ -16,7 +16,7 @@ DESCRIPTION = (
     "measured in the same run and its target (met or missed) to bench/results.json, under the machine it was measured "
     "on (CPU model, SIMD level, cores, Python and library versions, date), and as the markdown tables of "
     "bench/results.md. A machine's new run replaces its previous one of the same mode and keeps the other machines' "
-    "runs, so their figures sit side by side. Exit status 1 when a bench failed or printed no figures (--strict: also "
+    "runs (and a run with the other --kernel), so their figures sit side by side. Exit status 1 when a bench failed or printed no figures (--strict: also "
     "when a target was missed). The machine is shared: run nothing else meanwhile, and compare ratios, not times."
 )
 
@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="where results.json, results.md and runs/ go (default: --bench-dir)")
     p.add_argument("--timeout", type=positive_float, default=3600.0, help="stop a bench after this many seconds [s] (default 3600)")
     p.add_argument("--strict", action="store_true", help="exit 1 when a figure misses its target")
+    p.add_argument("--kernel", choices=("numpy", "compiled"), default=None,
+                   help="the particle filter's kernel the benches run with (sets SWARM_KERNEL for them; default: as SWARM_KERNEL "
+                        "says, else numpy); a machine's numpy and compiled runs are kept side by side")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from .common import CLIError
 
     s = BenchSettings(names=tuple(args.names), quick=args.quick, bench_dir=args.bench_dir, out=args.out or args.bench_dir,
-                      timeout=args.timeout, strict=args.strict)  # fmt: skip
+                      timeout=args.timeout, strict=args.strict, kernel=args.kernel)  # fmt: skip
     try:
         return run(s)
     except BenchError as e:

@@ -53,6 +53,7 @@ class BenchSettings:
     timeout: float = 3600.0
     strict: bool = False  # a missed target makes the exit status 1
     extra: dict[str, tuple[str, ...]] = field(default_factory=dict)  # name -> more arguments for that bench
+    kernel: str | None = None  # the particle filter's kernel the benches run with (SWARM_KERNEL); None: as set, else numpy
 
 
 def simd_level(flags: set[str]) -> str:
@@ -63,8 +64,11 @@ def simd_level(flags: set[str]) -> str:
     return "baseline" if flags else "unknown"
 
 
-def machine() -> dict[str, Any]:
-    """This machine as a figure names it: CPU model, SIMD level, cores, OS, Python and the libraries' versions."""
+def machine(kernel: str | None = None) -> dict[str, Any]:
+    """This machine as a figure names it: CPU model, SIMD level, cores, OS, Python and the libraries' versions, and
+    the particle filter's kernel the figures were measured with (``kernel``, else ``$SWARM_KERNEL``, else numpy)."""
+    from agents.core import kernel as kernels
+
     model, flags = platform.processor() or "unknown CPU", set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -82,13 +86,14 @@ def machine() -> dict[str, Any]:
         except PackageNotFoundError:
             versions[pkg] = None
     return {"cpu": model, "simd": simd_level(flags), "cores": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "versions": versions}  # fmt: skip
+            "python": platform.python_version(), "versions": versions,
+            "kernel": kernel or os.environ.get(kernels.ENV, "").strip().lower() or "numpy", "kernel_built": kernels.describe()}  # fmt: skip
 
 
 def machine_line(m: dict[str, Any]) -> str:
     v = m["versions"]
     return (f"{m['cpu']} ({m['simd']}), {m['cores']} cores; Python {m['python']}, numpy {v.get('numpy')}, "
-            f"zenoh {v.get('eclipse-zenoh')}")  # fmt: skip
+            f"zenoh {v.get('eclipse-zenoh')}; filter kernel {m.get('kernel', 'numpy')}")  # fmt: skip
 
 
 def selected(s: BenchSettings) -> list[str]:
@@ -109,6 +114,8 @@ def run_one(s: BenchSettings, name: str, log: IO[str], echo: IO[str]) -> dict[st
     with tempfile.TemporaryDirectory(prefix="swarm-bench-") as tmp:
         figures_file = Path(tmp) / "figures.jsonl"
         env = {**os.environ, "SWARM_BENCH_FIGURES": str(figures_file), "PYTHONUNBUFFERED": "1"}
+        if s.kernel:
+            env["SWARM_KERNEL"] = s.kernel
         t0 = time.monotonic()
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True)
         assert proc.stdout is not None
@@ -153,7 +160,14 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     """Run the benches, write ``results.json`` and ``results.md`` under ``s.out``; 1 when a bench failed or
     printed no figures (or, ``strict``, missed a target), else 0."""
     names = selected(s)
-    m = machine()
+    if s.kernel is not None:
+        from agents.core.kernel import selected as kernel_selected
+
+        try:
+            kernel_selected(s.kernel)
+        except (ValueError, RuntimeError) as e:
+            raise BenchError(str(e)) from None
+    m = machine(s.kernel)
     started = datetime.now(timezone.utc)
     echo.write(f"swarm bench: {', '.join(names)} ({'quick' if s.quick else 'full'}) on {machine_line(m)}\n")
     runs_dir = s.out / "runs"
@@ -176,7 +190,8 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     path = s.out / "results.json"
     runs = []
     for r in load_runs(path):
-        if (r["machine"]["cpu"], r["machine"]["cores"], r["mode"]) != (m["cpu"], m["cores"], this["mode"]):
+        if (r["machine"]["cpu"], r["machine"]["cores"], r["machine"].get("kernel", "numpy"), r["mode"]) != (
+            m["cpu"], m["cores"], m["kernel"], this["mode"]):  # fmt: skip
             runs.append(r)
             continue
         # this machine's previous run: a subset replaces only its own benches in it, and a failed bench does not

@@ -1,0 +1,65 @@
+"""Which implementation of the particle filter's per-particle passes runs: the numpy reference or the compiled kernel.
+
+The compiled kernel (``agents/core/kernel_rs/``, a Rust extension built by ``pip install`` when cargo is there,
+imported as ``agents.core._kernel``) fuses two passes of :class:`~agents.core.particle_belief.ParticleBelief`:
+
+- the prediction's Box-Muller transform and move (Eq. 11): one pass over the uniforms instead of eight numpy calls,
+  with vectorised float32 ``log``, ``sin`` and ``cos`` (numpy's float32 ``log1p`` is a scalar loop);
+- the moments pass (the weighted mean offset and mean unit vector of every cloud, the inputs of Eq. 6).
+
+The draws, the weighting and the resampling are the same numpy code on both paths: a run with the kernel uses the
+same random numbers, and differs from the numpy path only by the rounding of those two passes (the kernel is the
+more accurate of the two: within 4 ulp of the float64 transform, where numpy's ``cos(2 pi u)`` rounds its argument
+first). A run's trajectories then part after some steps, as any change of rounding makes them. On every x86-64 the
+kernel gives the same bits (AVX2 chosen at run time, no FMA contraction, fixed summation order), so distributed
+and in-process runs still agree bit for bit when both use it.
+
+``SWARM_KERNEL`` chooses, read when an estimator is made: ``numpy`` (the default, the reference every figure of the
+paper's reproduction was made with) or ``compiled`` (an error if the extension was not built). Child processes
+(agents, agent hosts, the simulator's workers) inherit it, so one setting covers a whole run.
+"""
+
+from __future__ import annotations
+
+import os
+from types import ModuleType
+
+ENV = "SWARM_KERNEL"
+CHOICES = ("numpy", "compiled")
+
+
+class KernelUnavailable(RuntimeError):
+    """SWARM_KERNEL=compiled where the extension was not built."""
+
+
+def compiled_module() -> ModuleType | None:
+    """The compiled kernel's module, or None where it was not built (no cargo when the package was installed)."""
+    try:
+        from . import _kernel  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return _kernel
+
+
+def selected(choice: str | None = None) -> ModuleType | None:
+    """The kernel module to use (None: the numpy reference) for ``choice``, else ``$SWARM_KERNEL``, else numpy.
+
+    Raises ValueError for an unknown choice and :class:`KernelUnavailable` for ``compiled`` without the extension."""
+    name = (choice if choice is not None else os.environ.get(ENV, "")).strip().lower() or "numpy"
+    if name not in CHOICES:
+        raise ValueError(f"{ENV} must be one of {', '.join(CHOICES)}, got {name!r}")
+    if name == "numpy":
+        return None
+    module = compiled_module()
+    if module is None:
+        raise KernelUnavailable(
+            f"{ENV}=compiled, but the compiled kernel (agents.core._kernel) is not built: it is built by "
+            "`pip install` of this package where cargo is on PATH (make .venv/.installed); or unset it for numpy"
+        )
+    return module
+
+
+def describe() -> str:
+    """One line for a benchmark's machine line: which kernels exist here and the instruction set the compiled one uses."""
+    module = compiled_module()
+    return "compiled kernel not built" if module is None else f"compiled kernel built ({module.isa()})"
