@@ -22,7 +22,6 @@ Box-Muller). Not in the floor: the normals of a cloud restarted from a reading (
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import time
 
@@ -167,7 +166,7 @@ def main() -> None:
     if args.quick:
         args.repeats = 600
     print(f"machine: {cpu_model()}, {platform.machine()}, python {platform.python_version()}, numpy {np.__version__}; "
-          f"filter kernel {os.environ.get(kernel.ENV) or 'numpy'} ({kernel.describe()})")
+          f"filter kernel {kernel.active()} ({kernel.describe()})")
     print(f"{'neighbours':>10s} {'readings':>16s} {'ours [us]':>10s} {'loop [us]':>10s} {'speed-up':>8s}  target")
     for k, target, speedup in ((3, 60.0, 3.0), (50, 500.0, 3.5)):
         for mode, label in (("schedule", "0.5 Hz schedule"), ("none", "none this step"), ("one", "one this step")):

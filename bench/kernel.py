@@ -43,7 +43,7 @@ def main() -> int:
     for name in args.profiles:
         scn = msgspec.structs.replace(PROFILES[name], runs=args.runs)
         res = {}
-        for k in kernel.CHOICES:
+        for k in kernel.KERNELS:
             os.environ[kernel.ENV] = k
             res[k] = run_experiment(scn, jobs=args.jobs, keep_trajectory=False)
         os.environ.pop(kernel.ENV, None)

@@ -5,6 +5,7 @@ process, and clear errors when it is asked for and not there."""
 from __future__ import annotations
 
 import os
+import pickle
 import threading
 from pathlib import Path
 from types import ModuleType
@@ -107,12 +108,12 @@ def test_the_avx2_and_the_baseline_code_give_the_same_bits() -> None:
 
 def test_the_estimator_on_the_kernel_draws_the_same_numbers_and_agrees_with_numpy() -> None:
     _compiled()
-    est = {k: pb.ParticleBelief(NOISE, n_particles=512, kernel=k) for k in kernels.CHOICES}
+    est = {k: pb.ParticleBelief(NOISE, n_particles=512, kernel=k) for k in kernels.KERNELS}
     states = {k: e.init_state(4, 3) for k, e in est.items()}
     rng0 = np.random.default_rng(5)
     q0 = rng0.normal(size=(2, 4, 3, 512)).astype(np.float32)
     odom = rng0.normal(size=(4, 3))
-    gens = {k: np.random.default_rng(99) for k in kernels.CHOICES}
+    gens = {k: np.random.default_rng(99) for k in kernels.KERNELS}
     for k, s in states.items():
         s.q[...] = q0
         est[k].predict(s, 0.064, gens[k])
@@ -147,11 +148,25 @@ def test_asking_for_a_kernel_that_is_not_there_or_unknown_is_a_clear_error(monke
     with pytest.raises(kernels.KernelUnavailable):
         pb.ParticleBelief(NOISE)
     monkeypatch.setenv(kernels.ENV, "fast")
-    with pytest.raises(ValueError, match="SWARM_KERNEL must be one of numpy, compiled, got 'fast'"):
+    with pytest.raises(ValueError, match="SWARM_KERNEL must be one of auto, numpy, compiled, got 'fast'"):
         pb.ParticleBelief(NOISE)
     monkeypatch.setenv(kernels.ENV, " NumPy ")
     assert pb.ParticleBelief(NOISE)._kernel is None
     assert kernels.describe() == "compiled kernel not built"
+    # auto (the default) without the extension: the numpy reference
+    monkeypatch.delenv(kernels.ENV)
+    assert pb.ParticleBelief(NOISE)._kernel is None and kernels.active() == "numpy"
+
+
+def test_auto_the_default_is_the_compiled_kernel_where_it_was_built(monkeypatch: pytest.MonkeyPatch) -> None:
+    k = _compiled()
+    monkeypatch.delenv(kernels.ENV, raising=False)
+    assert pb.ParticleBelief(NOISE)._kernel is k and kernels.active() == "compiled"
+    est = pb.ParticleBelief(NOISE)
+    assert pickle.loads(pickle.dumps(est)).kernel == "compiled"  # by name: an experiment's workers get it
+    monkeypatch.setenv(kernels.ENV, "auto")
+    assert pb.ParticleBelief(NOISE)._kernel is k
+    assert pb.ParticleBelief(NOISE, kernel="numpy")._kernel is None
 
 
 def test_agent_processes_on_the_kernel_reproduce_the_in_process_run_bit_for_bit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -164,6 +179,7 @@ def test_agent_processes_on_the_kernel_reproduce_the_in_process_run_bit_for_bit(
 
     fig6b = PROFILES["fig6b"]
     scn = msgspec.structs.replace(fig6b, runs=1, duration=20.0, world=msgspec.structs.replace(fig6b.world, robots=6))
+    monkeypatch.setenv(kernels.ENV, "numpy")
     ref_numpy = run_single(scn, "bayesian")
     monkeypatch.setenv(kernels.ENV, "compiled")
     res = launch(LaunchSettings(scenario=scn, controller="bayesian", out=tmp_path, agents_per_process=3), threading.Event())
@@ -171,3 +187,19 @@ def test_agent_processes_on_the_kernel_reproduce_the_in_process_run_bit_for_bit(
     assert res.stats["missing_twists"] == 0
     assert np.abs(res.poses - ref).max() <= 1e-12
     assert np.abs(ref - ref_numpy).max() > 1e-9
+
+
+def test_a_run_names_its_kernel_and_a_bad_swarm_kernel_stops_it_before_any_process_starts(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    def swarm(*args: str, kernel: str) -> subprocess.CompletedProcess[str]:
+        env = {**os.environ, kernels.ENV: kernel, "MPLBACKEND": "Agg"}
+        return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+
+    bad = swarm("sim", "--duration", "1", "--out", "sim", "--quiet", kernel="fast")
+    assert bad.returncode == 2 and "SWARM_KERNEL must be one of auto, numpy, compiled, got 'fast'" in bad.stderr
+    assert "Traceback" not in bad.stderr and not list(tmp_path.glob("sim/*"))  # nothing run, nothing written
+    ok = swarm("experiment", "fig6b", "--runs", "2", "--duration", "1", "--out", "e", "--quiet", kernel="numpy")
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.splitlines()[0].endswith("; seed 0; filter kernel numpy")

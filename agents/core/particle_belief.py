@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
+from types import ModuleType
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -266,7 +267,7 @@ class ParticleBelief(Estimator):
         max_obs_age: float | None = None,
         kernel: str | None = None,
     ) -> None:
-        """kernel: ``numpy`` or ``compiled`` (see :mod:`agents.core.kernel`); None: ``$SWARM_KERNEL``, else numpy."""
+        """kernel: ``auto``, ``numpy`` or ``compiled`` (see :mod:`agents.core.kernel`); None: ``$SWARM_KERNEL``, else auto."""
         super().__init__(max_obs_age)
         if int(n_particles) < 1:
             raise ValueError(f"particles must be >= 1, got {n_particles}")
@@ -282,7 +283,13 @@ class ParticleBelief(Estimator):
         self.resample_threshold = float(resample_threshold)
         self.resampling = resampling
         self._resample = SCHEMES[resampling]
-        self._kernel = _kernels.selected(kernel)
+        # by name, so that the estimator pickles (an experiment's workers, a Dask sweep); the module is looked up per use
+        self.kernel = _kernels.active(kernel)
+
+    @property
+    def _kernel(self) -> ModuleType | None:
+        """The compiled kernel's module when this estimator runs on it, else None (the numpy reference)."""
+        return None if self.kernel == "numpy" else _kernels.selected("compiled")
 
     def init_state(self, n_agents: int, n_slots: int) -> ParticleState:
         shape = (n_agents, n_slots, self.n_particles)
@@ -440,7 +447,8 @@ class ParticleBelief(Estimator):
             q = state.q
             _, a, k, p = q.shape
             o3 = np.ascontiguousarray(odom[:, :2].T, np.float32)[:, :, None]  # (2, A, 1)
-            return self._kernel.local_sums(q.reshape(2, a * k, p), state.w.reshape(1, a * k, p), o3, k).reshape(4, a, k)
+            w = np.ascontiguousarray(state.w).reshape(1, a * k, p)  # (the kernel reads rows of contiguous particles)
+            return self._kernel.local_sums(q.reshape(2, a * k, p), w, o3, k).reshape(4, a, k)
         b = state.blocks()
         o = odom.astype(np.float32)[:, :2].T[:, :, None, None]  # (2, A, 1, 1): the robot's position
         if len(b.local) == 1:

@@ -7,7 +7,7 @@ import argparse
 
 from agents.core.agent_step import CONTROLLERS
 
-from .common import CLIError, add_log_level, add_swarm_argument, help_default, nonneg_int, one_controller, positive_float, robot_name
+from .common import CLIError, add_log_level, add_swarm_argument, filter_kernel, help_default, nonneg_int, one_controller, positive_float, robot_name
 
 NAME = "agent"
 HELP = "run one robot's agent (or several robots' agents in one process): Bayes filter + control law on each robot's own Zenoh keys"
@@ -91,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         )
         for robot in robots
     ]
+    filter_kernel([s.agent.controller for s in settings])  # a bad SWARM_KERNEL is a clear error before the session opens
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
         return AgentRuntime(sess, settings).run(stop)

@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strict", action="store_true", help="exit 1 when a figure misses its target")
     p.add_argument("--kernel", choices=("numpy", "compiled"), default=None,
                    help="the particle filter's kernel the benches run with (sets SWARM_KERNEL for them; default: as SWARM_KERNEL "
-                        "says, else numpy); a machine's numpy and compiled runs are kept side by side")  # fmt: skip
+                        "says, else the compiled one where built); a machine's numpy and compiled runs are kept side by side")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -292,6 +292,19 @@ def resolve_scenario(args: argparse.Namespace) -> Scenario:
     return revalidated(scn, changes)
 
 
+def filter_kernel(controllers: list[str] | str) -> str:
+    """``, filter kernel numpy|compiled`` for a run header when a controller is the particle filter (else empty): the
+    kernel SWARM_KERNEL picks here (agents/core/kernel.py), checked before any process starts."""
+    from agents.core import kernel
+
+    try:
+        name = kernel.active()
+    except (ValueError, RuntimeError) as exc:  # an unknown SWARM_KERNEL, or compiled where it was not built
+        raise CLIError(str(exc)) from None
+    names = [controllers] if isinstance(controllers, str) else controllers
+    return f", filter kernel {name}" if "bayesian" in names else ""
+
+
 def noise_text(scn: Scenario) -> str:
     n = scn.noise_model()
     cov = np.asarray(n.covariance)

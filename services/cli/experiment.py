@@ -8,7 +8,7 @@ from pathlib import Path
 
 from services.config.scenario import PROFILES, encode_scenario
 
-from .common import CLIError, noise_text, positive_int, resolve_scenario
+from .common import CLIError, filter_kernel, noise_text, positive_int, resolve_scenario
 from .sweep import open_executor, scheduler_address
 
 NAME = "experiment"
@@ -61,12 +61,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CLIError(str(exc)) from None
 
+    kernel = filter_kernel(list(scn.controllers)).replace(",", ";", 1)  # a bad SWARM_KERNEL: before the folder is claimed
     out = writable_dir(Path(args.out or f"out/{scn.name}"))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM ends it as Ctrl-C does: status 130
     with OutputLock(out):  # no other run writes this folder while this one computes and writes it
         print(
             f"{scn.name}: {scn.runs} runs x {', '.join(scn.controllers)}; {scn.world.robots} robots, "
-            f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}",
+            f"{scn.duration:g} s at dt {scn.world.dt:g} s; noise {noise_text(scn)}; seed {scn.seed}"
+            + kernel,
             flush=True,
         )
         with open_executor(args.scheduler, args.jobs, dask=bool(args.scheduler)) as executor:

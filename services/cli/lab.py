@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import add_log_level, check_view, nonneg_int, positive_float
+from .common import add_log_level, check_view, filter_kernel, nonneg_int, positive_float
 
 NAME = "lab"
 HELP = "run a real or mixed swarm from a lab file (tracker, gateways, simulator, sensing, agents); --fake for a dry run"
@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         view=args.view,
         restart=args.restart,
     )
+    kernel = filter_kernel(lab.controller)  # before the output folder is claimed: a bad SWARM_KERNEL touches nothing
     try:
         check_settings(settings)
     except ValueError as exc:  # LabError and PathError included
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     check_view(args.view)
     real, sim = len(lab.real()), len(lab.simulated())
     print(
-        f"swarm lab {lab.name}: {real} real + {sim} simulated robots ({lab.controller}), "
+        f"swarm lab {lab.name}: {real} real + {sim} simulated robots ({lab.controller}{kernel}), "
         + (f"{lab.duration:g} s" if lab.duration else "until Ctrl-C")
         + f", swarm {lab.swarm}" + (", fake lab (dry run)" if args.fake else f", SwisTrack {lab.tracker.swistrack}")
         + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),

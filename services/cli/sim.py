@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import CLIError, add_log_level, add_swarm_argument, check_view, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
+from .common import CLIError, add_log_level, add_swarm_argument, check_view, filter_kernel, noise_text, nonneg_float, one_controller, positive_float, positive_int, revalidated
 
 NAME = "sim"
 HELP = "the main job: embedded router + simulator + one agent process per robot (or per K robots), with progress and a summary"
@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.wait_agents is not None:
         settings.wait_agents = args.wait_agents
+    kernel = filter_kernel(settings.controller)  # before the output folder is claimed: a bad SWARM_KERNEL touches nothing
     try:
         check_settings(settings)
     except ValueError as exc:  # PathError included
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     procs = -(-scn.world.robots // k)
     who = f"{scn.world.robots} agent processes" if k == 1 else f"{scn.world.robots} robots in {procs} agent process{'es' if procs > 1 else ''} (up to {k} each)"
     print(
-        f"swarm sim: {who} ({settings.controller}), {settings.clock}, {scn.duration:g} s, "
+        f"swarm sim: {who} ({settings.controller}{kernel}), {settings.clock}, {scn.duration:g} s, "
         f"noise {noise_text(scn)}, seed {scn.seed}, swarm {settings.swarm}"
         + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
         flush=True,

@@ -66,7 +66,8 @@ def simd_level(flags: set[str]) -> str:
 
 def machine(kernel: str | None = None) -> dict[str, Any]:
     """This machine as a figure names it: CPU model, SIMD level, cores, OS, Python and the libraries' versions, and
-    the particle filter's kernel the figures were measured with (``kernel``, else ``$SWARM_KERNEL``, else numpy)."""
+    the particle filter's kernel the figures were measured with (``kernel``, else ``$SWARM_KERNEL``, else auto: the
+    compiled one where built)."""
     from agents.core import kernel as kernels
 
     model, flags = platform.processor() or "unknown CPU", set()
@@ -87,7 +88,15 @@ def machine(kernel: str | None = None) -> dict[str, Any]:
             versions[pkg] = None
     return {"cpu": model, "simd": simd_level(flags), "cores": os.cpu_count(), "platform": platform.platform(),
             "python": platform.python_version(), "versions": versions,
-            "kernel": kernel or os.environ.get(kernels.ENV, "").strip().lower() or "numpy", "kernel_built": kernels.describe()}  # fmt: skip
+            "kernel": _kernel_name(kernels, kernel), "kernel_built": kernels.describe()}  # fmt: skip
+
+
+def _kernel_name(kernels: Any, choice: str | None) -> str:
+    """The kernel a bench runs with here (auto resolved), or the asked one when it cannot run (the bench will say)."""
+    try:
+        return str(kernels.active(choice))
+    except (ValueError, RuntimeError):
+        return choice or os.environ.get(kernels.ENV, "?")
 
 
 def machine_line(m: dict[str, Any]) -> str:
