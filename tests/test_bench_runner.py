@@ -46,7 +46,7 @@ def bench_dir(tmp_path: Path) -> Path:
 
 def test_the_runner_collects_figures_says_which_bench_failed_and_keeps_every_report(tmp_path: Path) -> None:
     d = bench_dir(tmp_path)
-    res = subprocess.run([*SWARM, "bench", "agent_step", "real", "--quick", "--bench-dir", str(d)], capture_output=True, text=True,
+    res = subprocess.run([*SWARM, "bench", "agent_step", "real", "--quick", "--bench-dir", str(d), "--kernel", "numpy"], capture_output=True, text=True,
                          cwd=tmp_path, timeout=120)  # fmt: skip
     print(res.stdout[-1500:])
     assert res.returncode == 1, res.stdout + res.stderr  # real.py exited 3
@@ -72,11 +72,11 @@ def test_the_runner_collects_figures_says_which_bench_failed_and_keeps_every_rep
 def test_a_second_run_replaces_its_machines_benches_and_keeps_another_machines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     d = bench_dir(tmp_path)
     out = tmp_path / "out"
-    s = BenchSettings(names=("agent_step",), bench_dir=d, out=out)
+    s = BenchSettings(names=("agent_step",), bench_dir=d, out=out, kernel="numpy")
     log = tmp_path / "log.txt"
     with open(log, "w") as echo:
         assert runner.run(s, echo) == 0
-        assert runner.run(BenchSettings(names=("agent_step", "real"), bench_dir=d, out=out), echo) == 1
+        assert runner.run(BenchSettings(names=("agent_step", "real"), bench_dir=d, out=out, kernel="numpy"), echo) == 1
         first = (out / "runs" / "agent_step.txt").read_text()
         (d / "agent_step.py").write_text("raise SystemExit(5)\n")  # agent_step now fails: its good figures stay
         assert runner.run(s, echo) == 1
@@ -132,3 +132,20 @@ def test_the_real_agent_step_bench_through_the_runner(tmp_path: Path) -> None:
         assert f["value"] > 0 and f["baseline"] > 0 and f["met"] in (True, False)
         want = f["baseline"] / f["value"] if "loop" in f["ratio_name"] else f["value"] / f["baseline"]
         assert f["ratio"] == pytest.approx(want)
+
+
+def test_a_run_on_the_compiled_kernel_sits_beside_the_numpy_run_of_the_same_machine(tmp_path: Path) -> None:
+    from agents.core import kernel
+
+    d = bench_dir(tmp_path)
+    with open(tmp_path / "log.txt", "w") as echo:
+        assert runner.run(BenchSettings(names=("agent_step",), bench_dir=d, kernel="numpy", out=d), echo) == 0
+        if kernel.compiled_module() is None:
+            with pytest.raises(runner.BenchError, match="not built"):
+                runner.run(BenchSettings(names=("agent_step",), bench_dir=d, kernel="compiled", out=d), echo)
+            return
+        assert runner.run(BenchSettings(names=("agent_step",), bench_dir=d, kernel="compiled", out=d), echo) == 0
+    runs = json.loads((d / "results.json").read_text())["runs"]
+    assert [r["machine"]["kernel"] for r in runs] == ["numpy", "compiled"]
+    assert (d / "runs" / "agent_step.txt").exists() and (d / "runs" / "agent_step-compiled.txt").exists()
+    assert "filter kernel numpy" in (d / "results.md").read_text() and "filter kernel compiled" in (d / "results.md").read_text()

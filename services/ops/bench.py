@@ -186,7 +186,8 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     for name in names:
         echo.write(f"[{len(benches) + 1}/{len(names)}] {name}: {BENCHES[name]}\n")
         echo.flush()
-        report = runs_dir / f"{name}{'-quick' if s.quick else ''}.txt"
+        # a machine's numpy and compiled runs side by side: the compiled kernel's reports are NAME-compiled.txt
+        report = runs_dir / f"{name}{'-quick' if s.quick else ''}{'' if m['kernel'] == 'numpy' else '-' + m['kernel']}.txt"
         partial = report.with_suffix(".partial.txt")
         with open(partial, "w", encoding="utf-8") as log:
             b = run_one(s, name, log, echo)
