@@ -87,6 +87,14 @@ def test_schema_is_the_work_tree_s(image: dict[str, object], containers: Contain
     assert one.returncode == 0 and set(json.loads(one.stdout)) == {"pose"}, one.stdout + one.stderr
 
 
+def test_the_image_runs_the_compiled_filter_kernel(image: dict[str, object], containers: Containers) -> None:
+    """The project's wheel carries the kernel cargo built on the host (no build tools in the image), and it runs there."""
+    code = "from agents.core import kernel; print(kernel.active(), kernel.describe())"
+    r = containers.run("-c", code, entrypoint="/opt/swarm/bin/python")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[0] == "compiled", r.stdout
+
+
 def test_runs_as_a_non_root_user(image: dict[str, object], containers: Containers) -> None:
     r = containers.run("-u", entrypoint="id")
     assert r.returncode == 0, r.stderr
