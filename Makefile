@@ -95,7 +95,7 @@ base-image:
 # EXTRA_PACKAGES: plugin package folders to put in the image (make image EXTRA_PACKAGES=examples/swarm-example-plugins)
 EXTRA_PACKAGES ?=
 wheelhouse: | $(BIN)/python
-	PYTHON=$(BIN)/python EXTRA_PACKAGES="$(EXTRA_PACKAGES)" deploy/wheelhouse.sh $(IMAGE_CONTEXT)
+	PATH="$(dir $(CARGO)):$$PATH" PYTHON=$(BIN)/python EXTRA_PACKAGES="$(EXTRA_PACKAGES)" deploy/wheelhouse.sh $(IMAGE_CONTEXT)
 
 # The build stages are tagged too ($(IMAGE)-build:runtime and :project; deps is their parent), so
 # that pruning the images a rebuild replaced (untagged now, ours by their labels) keeps the layer

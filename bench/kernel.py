@@ -4,8 +4,10 @@ The compiled kernel (agents/core/kernel.py) rounds Box-Muller and the moments di
 part from the reference's after some steps; what must hold is the statistics. For each profile this runs the same
 seeds with both kernels (``SWARM_KERNEL``, inherited by the experiment's worker processes) and prints, per
 controller, the mean RMSE at 10 / 20 / 30 / 60 s with its standard error over runs and the z-score of the
-difference (two independent Monte Carlo estimates: |z| < 3 is agreement within Monte Carlo error; the two share
-their seeds, so this is conservative), and the wall time of each kernel: the speed-up measured in the same run.
+difference as two Monte Carlo estimates (|z| < 3: within Monte Carlo error, the re-baseline's criterion), and the
+paired z of the per-run differences (run i with both kernels shares its seeds, so the two are positively correlated
+where the trajectories have not yet parted: the two-sample z understates a systematic difference there, the paired
+z does not; Basic and Motion have no particles and differ by exactly 0), and the wall time of each kernel.
 
     python bench/kernel.py [--runs 1000] [--jobs N]
 """
@@ -52,7 +54,7 @@ def main() -> int:
             f"{name}: {scn.runs} runs x {len(scn.controllers)} controllers; wall numpy {a.wall_seconds:.1f} s, "
             f"compiled {b.wall_seconds:.1f} s ({a.wall_seconds / b.wall_seconds:.2f}x) on {a.jobs} workers"
         )
-        print(f"  {'controller':<10} {'t [s]':>5} {'numpy [m]':>18} {'compiled [m]':>18} {'z':>6}")
+        print(f"  {'controller':<10} {'t [s]':>5} {'numpy [m]':>18} {'compiled [m]':>18} {'z':>6} {'paired z':>8}")
         for c in scn.controllers:
             for ts in SUMMARY_TIMES:
                 i = int(round(ts / scn.world.dt))
@@ -61,8 +63,11 @@ def main() -> int:
                 x, y = a.rmse[c][:, i], b.rmse[c][:, i]
                 sx, sy = x.std(ddof=1) / np.sqrt(x.size), y.std(ddof=1) / np.sqrt(y.size)
                 z = (y.mean() - x.mean()) / max(np.hypot(sx, sy), 1e-300)
+                d = y - x
+                sd = d.std(ddof=1) / np.sqrt(d.size)
+                paired = d.mean() / sd if sd > 0 else 0.0
                 worst = max(worst, abs(float(z)))
-                print(f"  {c:<10} {ts:>5g} {x.mean():>10.4f} ± {sx:.4f} {y.mean():>10.4f} ± {sy:.4f} {z:>6.2f}")
+                print(f"  {c:<10} {ts:>5g} {x.mean():>10.4f} ± {sx:.4f} {y.mean():>10.4f} ± {sy:.4f} {z:>6.2f} {paired:>8.2f}")
     print(f"largest |z|: {worst:.2f} ({'within' if worst < 3 else 'OUTSIDE'} Monte Carlo error, |z| < 3)")
     return 0 if worst < 3 else 1
 

@@ -46,7 +46,10 @@ def compiled_module() -> ModuleType | None:
     if not _module:
         try:
             from . import _kernel  # type: ignore[attr-defined]
-        except ImportError:
+        except ModuleNotFoundError:
+            _kernel = None
+        except ImportError as exc:  # built, but it does not load here (another glibc, a broken file): say why
+            log.warning("the compiled particle filter kernel does not load (%s): the numpy reference runs", exc)
             _kernel = None
         _module.append(_kernel)
     return _module[0]

@@ -9,7 +9,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from .common import CLIError, positive_int, resolve_scenario
+from .common import CLIError, filter_kernel, positive_int, resolve_scenario
 
 NAME = "sweep"
 HELP = "the Monte Carlo experiment over a grid of scenario values (a parameter sweep), on Dask distributed"
@@ -102,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         sweep = Sweep.build(scn, grid, args.block_runs)
     except SweepError as exc:
         raise CLIError(str(exc)) from None
+    filter_kernel(list(sweep.controllers))  # a bad SWARM_KERNEL: a clear error before the folder or a cluster
     out = writable_dir(Path(args.out))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM ends it as Ctrl-C does: status 130
     with OutputLock(out):

@@ -53,7 +53,7 @@ class BenchSettings:
     timeout: float = 3600.0
     strict: bool = False  # a missed target makes the exit status 1
     extra: dict[str, tuple[str, ...]] = field(default_factory=dict)  # name -> more arguments for that bench
-    kernel: str | None = None  # the particle filter's kernel the benches run with (SWARM_KERNEL); None: as set, else numpy
+    kernel: str | None = None  # the particle filter's kernel the benches run with (SWARM_KERNEL); None: as set, else auto
 
 
 def simd_level(flags: set[str]) -> str:

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 const SQRT_HALF: f32 = std::f32::consts::FRAC_1_SQRT_2;
 
-/// ln(x) for a normal x > 0 (Cephes `logf`: x = m 2^e, m in [sqrt(1/2), sqrt(2)), a degree-9 polynomial in m - 1).
+/// ln(x) for a normal x > 0, x <= 1 here (the sign bit is ignored and 0 gives about -88; Cephes `logf`: x = m 2^e, m in [sqrt(1/2), sqrt(2)), a degree-9 polynomial in m - 1).
 #[inline(always)]
 fn ln(x: f32) -> f32 {
     let bits = x.to_bits();
@@ -47,8 +47,9 @@ fn ln(x: f32) -> f32 {
 #[inline(always)]
 fn cos_sin_turns(turns: f32) -> (f32, f32) {
     let t = 4.0 * turns; // exact
-    // round to the nearest quarter turn: t + 0.5 is exact (t is a multiple of 2^-22 below 4) and in [0.5, 4.5]
-    let n = unsafe { (t + 0.5).to_int_unchecked::<i32>() };
+    // the nearest quarter turn: floor(t + 0.5), t + 0.5 in [0.5, 4.5] (rounded near 4, which truncation does not
+    // mind); `as` saturates (NaN -> 0) outside the domain instead of being undefined
+    let n = (t + 0.5) as i32;
     let x = (t - n as f32) * std::f32::consts::FRAC_PI_2; // t - n is exact, in [-0.5, 0.5]
     let z = x * x;
     let sin = ((-1.951_529_6e-4 * z + 8.332_161e-3) * z - 1.666_665_5e-1) * z * x + x;
@@ -76,6 +77,7 @@ fn walk_row(qx: &mut [f32], qy: &mut [f32], u: &[f32], phi: &[f32], scale: f32) 
     }
 }
 
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 #[target_feature(enable = "avx2")]
 unsafe fn walk_row_avx2(qx: &mut [f32], qy: &mut [f32], u: &[f32], phi: &[f32], scale: f32) {
     walk_row(qx, qy, u, phi, scale)
@@ -127,6 +129,7 @@ fn local_cloud(qx: &[f32], qy: &[f32], w: &[f32], ox: f32, oy: f32) -> [f32; 4] 
     out
 }
 
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
 #[target_feature(enable = "avx2")]
 unsafe fn local_cloud_avx2(qx: &[f32], qy: &[f32], w: &[f32], ox: f32, oy: f32) -> [f32; 4] {
     local_cloud(qx, qy, w, ox, oy)
@@ -183,11 +186,12 @@ fn walk(q: PyReadwriteArray3<'_, f32>, uniforms: PyReadonlyArray3<'_, f32>, scal
         let (u, phi) = (contiguous_rows(&ur, "uniforms")?, contiguous_rows(&pr, "uniforms")?);
         let x = xr.as_slice_mut().ok_or_else(|| PyValueError::new_err("q: rows must be contiguous"))?;
         let y = yr.as_slice_mut().ok_or_else(|| PyValueError::new_err("q: rows must be contiguous"))?;
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         if avx2 {
-            unsafe { walk_row_avx2(x, y, u, phi, s) }
-        } else {
-            walk_row(x, y, u, phi, s)
+            unsafe { walk_row_avx2(x, y, u, phi, s) };
+            continue;
         }
+        walk_row(x, y, u, phi, s)
     }
     Ok(())
 }
@@ -225,7 +229,13 @@ fn local_sums<'py>(
         let (xr, yr, wr) = (q.slice(s![0, c, ..]), q.slice(s![1, c, ..]), w.slice(s![0, c, ..]));
         let (x, y, wv) = (contiguous_rows(&xr, "q")?, contiguous_rows(&yr, "q")?, contiguous_rows(&wr, "w")?);
         let (ox, oy) = (o[[0, r, 0]], o[[1, r, 0]]);
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         let m = if avx2 { unsafe { local_cloud_avx2(x, y, wv, ox, oy) } } else { local_cloud(x, y, wv, ox, oy) };
+        #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+        let m = {
+            let _ = avx2;
+            local_cloud(x, y, wv, ox, oy)
+        };
         for k in 0..4 {
             out[[k, c]] = m[k];
         }
