@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
-from types import ModuleType
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -289,7 +289,8 @@ class ParticleBelief(Estimator):
     @property
     def _kernel(self) -> ModuleType | None:
         """The compiled kernel's module when this estimator runs on it, else None (the numpy reference)."""
-        return None if self.kernel == "numpy" else _kernels.selected("compiled")
+        # the import is cached; selected() only when it failed, for its error (unpickled where it was not built)
+        return None if self.kernel == "numpy" else _kernels.compiled_module() or _kernels.selected("compiled")
 
     def init_state(self, n_agents: int, n_slots: int) -> ParticleState:
         shape = (n_agents, n_slots, self.n_particles)
@@ -312,10 +313,11 @@ class ParticleBelief(Estimator):
         scale = np.float32(-2.0 * sigma * sigma)
         walk, blocks = state.blocks().walk()
         rng.random(dtype=np.float32, out=walk)  # the x half, then the y half (as isotropic_gaussian_2d)
-        if self._kernel is not None:
+        kern = self._kernel
+        if kern is not None:
             q = state.q
             _, a, k, p = q.shape
-            self._kernel.walk(q.reshape(2, a, k * p), walk.reshape(2, a, k * p), np.full(a, scale, np.float32))
+            kern.walk(q.reshape(2, a, k * p), walk.reshape(2, a, k * p), np.full(a, scale, np.float32))
             return
         for out, u, phi, rho, q in blocks:  # Box-Muller and the move, block by block while it is in cache
             _box_muller(out, u, phi, rho, scale)
@@ -342,6 +344,7 @@ class ParticleBelief(Estimator):
         noise = state.scratch(5, (2, g, k, p))
         r = state.scratch(4, (g, k, p))
         moving, ws = step.tolist(), widths.tolist()  # Python lists: the loop below reads one entry per row
+        kern = self._kernel
         for a0 in range(0, a, g):
             a1 = min(a, a0 + g)
             sub = moving[a0:a1]
@@ -360,9 +363,9 @@ class ParticleBelief(Estimator):
                     if w:
                         rngs[i].random(dtype=np.float32, out=d[j, 0, :w])
                         rngs[i].random(dtype=np.float32, out=d[j, 1, :w])
-            if self._kernel is not None:
+            if kern is not None:
                 # d's halves as (2, n, K*P) views (no copy: K and P are contiguous); a row with scale 0 is not moved
-                self._kernel.walk(q[:, a0:a1].reshape(2, n, k * p), d.transpose(1, 0, 2, 3).reshape(2, n, k * p), scale[a0:a1, 0, 0])
+                kern.walk(q[:, a0:a1].reshape(2, n, k * p), d.transpose(1, 0, 2, 3).reshape(2, n, k * p), scale[a0:a1, 0, 0])
                 continue
             out = noise[:, :n]
             _box_muller_into(d[:, 0], d[:, 1], out, out[0], out[1], r[:n], scale[a0:a1])
@@ -442,13 +445,15 @@ class ParticleBelief(Estimator):
 
     def _local_unit(self, state: ParticleState, odom: NDArray) -> NDArray:
         """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K) float32:
-        mean dx, mean dy, mean unit x, mean unit y. Computed block by block of rows (see :data:`BLOCK_PARTICLES`)."""
-        if self._kernel is not None and state.w.size:
+        mean dx, mean dy, mean unit x, mean unit y. Computed by the compiled kernel in one pass, or in numpy block by block
+        of rows (see :data:`BLOCK_PARTICLES`)."""
+        kern = self._kernel
+        if kern is not None and state.w.size:
             q = state.q
             _, a, k, p = q.shape
             o3 = np.ascontiguousarray(odom[:, :2].T, np.float32)[:, :, None]  # (2, A, 1)
             w = np.ascontiguousarray(state.w).reshape(1, a * k, p)  # (the kernel reads rows of contiguous particles)
-            return self._kernel.local_sums(q.reshape(2, a * k, p), w, o3, k).reshape(4, a, k)
+            return kern.local_sums(q.reshape(2, a * k, p), w, o3, k).reshape(4, a, k)
         b = state.blocks()
         o = odom.astype(np.float32)[:, :2].T[:, :, None, None]  # (2, A, 1, 1): the robot's position
         if len(b.local) == 1:
