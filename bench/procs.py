@@ -29,6 +29,16 @@ def rss(pid: int) -> int | None:
     return None
 
 
+def memory(pid: int) -> tuple[int, int] | None:
+    """(resident [bytes], of it anonymous [bytes]: RssAnon, what the kernel cannot drop or write back to a file) of
+    ``pid``, or None when it is gone. The rest is file pages (the binary's, a mapped file's page cache)."""
+    try:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
+        return int(fields["VmRSS"].split()[0]) * 1024, int(fields["RssAnon"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def proc_table() -> dict[int, tuple[int, int, list[str]]]:
     """pid -> (parent pid, session id, argument list) of every live process (zombies left out)."""
     out = {}

@@ -13,8 +13,11 @@ Figures (written to ``--out``/soak.txt and printed):
   lines, as a share of all periods; the simulator's missing and stale twists and deadman stops;
 - sequence gaps per key kind (``obs``, ``odom``, ``cmd_vel``, ``belief``, ``pose``, ``clock``), from the
   recorder's per-channel counts (a gap is a message the recorder never heard);
-- resident memory (VmRSS) of every process at start (once the simulator has heard every agent), middle and
-  end of the run; the bound: **no process grows by more than 10 % + 16 MiB from the middle to the end** (the first half holds the warm-up: caches, the recorder's channels);
+- resident memory (VmRSS, and its anonymous part RssAnon) of every process at start (once the simulator has heard
+  every agent), middle and end of the run; the bound: **no process's anonymous memory grows by more than 10 % +
+  16 MiB from the middle to the end** (the first half holds the warm-up: caches, the recorder's channels). File
+  pages are left out of the bound, said beside it: the simulator's pose history is a mapped file (its page cache,
+  which the kernel writes back and reclaims), the recorder's index a file it appends to;
 - the recorder's backlog (samples received, not yet written; its status lines, every 10 s), the
   recording's size per minute.
 
@@ -46,7 +49,7 @@ sys.path.insert(0, str(ROOT))
 from services.config.runtime import free_tcp_port  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from procs import cpu_model, proc_table, rss, swarm_command, tree  # noqa: E402  (bench/procs.py)
+from procs import cpu_model, memory, proc_table, swarm_command, tree  # noqa: E402  (bench/procs.py)
 
 SWARM = [sys.executable, "-m", "services.cli"]
 SCENARIO = ROOT / "deploy" / "scenarios" / "grid-256.toml"
@@ -113,7 +116,7 @@ def main() -> int:
     procs = {"router": router, "record": recorder, "sim": sim}
     roots = [p.pid for p in procs.values()]
     t_start = time.monotonic()
-    samples: list[tuple[float, dict[int, tuple[str, int]]]] = []  # (s since every host was up, pid -> (role, rss))
+    samples: list[tuple[float, dict[int, tuple[str, int, int]]]] = []  # (s since every host was up, pid -> (role, rss, anon))
     sizes: list[tuple[float, int]] = []
     up_at: float | None = None
     try:
@@ -131,7 +134,7 @@ def main() -> int:
                     print(f"every agent host up after {now - t_start:.0f} s; soaking {seconds:.0f} s", flush=True)
                 continue
             pids = soak_processes(roots)
-            samples.append((now - up_at, {p: (role, rss(p) or 0) for p, role in pids.items()}))
+            samples.append((now - up_at, {p: (role, *(memory(p) or (0, 0))) for p, role in pids.items()}))
             size = rec_path.stat().st_size if rec_path.exists() else 0
             sizes.append((now - up_at, size))
             if len(samples) % 12 == 0:
@@ -212,14 +215,15 @@ def report(a: argparse.Namespace, work: Path, samples, sizes, codes: dict[str, i
     # memory
     if len(samples) >= 3:
         first, mid, last = samples[0], samples[len(samples) // 2], samples[-1]
-        lines.append(f"resident memory [MiB] at {first[0]:.0f} s / {mid[0]:.0f} s / {last[0]:.0f} s; bound: middle -> end "
-                     f"<= +{100 * GROWTH_SHARE:.0f} % + {GROWTH_BYTES >> 20} MiB")  # fmt: skip
-        for pid, (role, r_end) in sorted(last[1].items(), key=lambda kv: kv[1][0]):
-            r0 = first[1].get(pid, (role, 0))[1]
-            rm = mid[1].get(pid, (role, 0))[1]
-            within = r_end <= rm * (1 + GROWTH_SHARE) + GROWTH_BYTES
+        lines.append(f"memory [MiB] at {first[0]:.0f} s / {mid[0]:.0f} s / {last[0]:.0f} s, resident (of it anonymous); bound: "
+                     f"anonymous middle -> end <= +{100 * GROWTH_SHARE:.0f} % + {GROWTH_BYTES >> 20} MiB")  # fmt: skip
+        for pid, (role, r_end, a_end) in sorted(last[1].items(), key=lambda kv: kv[1][0]):
+            _, r0, a0 = first[1].get(pid, (role, 0, 0))
+            _, rm, am = mid[1].get(pid, (role, 0, 0))
+            within = a_end <= am * (1 + GROWTH_SHARE) + GROWTH_BYTES
             ok &= within
-            lines.append(f"  {role:36s} {r0 / 2**20:7.1f} {rm / 2**20:7.1f} {r_end / 2**20:7.1f}  {'within' if within else 'GROWS PAST THE BOUND'}")
+            cells = "  ".join(f"{r / 2**20:6.1f} ({an / 2**20:6.1f})" for r, an in ((r0, a0), (rm, am), (r_end, a_end)))
+            lines.append(f"  {role:36s} {cells}  {'within' if within else 'GROWS PAST THE BOUND'}")
     else:
         ok = False
         lines.append("too few memory samples (the run did not come up)")

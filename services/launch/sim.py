@@ -144,7 +144,7 @@ def launch(s: LaunchSettings, stop: threading.Event, progress=None, on_agents=No
         if on_agents is not None:
             on_agents(agents.procs)
         agents.watch(stop)
-        result = sim.run(stop, on_step=progress, agents_gone=agents.all_exited)
+        result = sim.run(stop, on_step=progress, agents_gone=agents.all_exited, history_dir=s.out)  # the poses wait on the output folder's disk
         agents.terminate()  # before the recorder stops: the agents' last zero twists are still recorded
         recording, failed = run.finish_recording()
         out = LaunchResult(**vars(result), recording=recording, recording_failed=failed)

@@ -8,8 +8,10 @@ receive time (Unix ns), ``publish_time`` the message's own stamp ``t`` (ns), ``s
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -18,7 +20,8 @@ from typing import Any, BinaryIO
 
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, ChunkIndex, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -257,6 +260,7 @@ def recover(broken: Path, fixed: Path) -> tuple[int, int]:
     with open(broken, "rb") as src, open(fixed, "wb") as dst:
         w = Writer(dst, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
         w.start(profile="", library="bayesian-rendezvous-swarm (recovered)")
+        spilled = spill_chunk_indexes(w, fixed.parent)
         schema_map: dict[int, int] = {}
         channel_map: dict[int, int] = {}
         for rec in complete_records(src):
@@ -270,4 +274,82 @@ def recover(broken: Path, fixed: Path) -> tuple[int, int]:
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, dict(rec.metadata))
         w.finish()
+        if spilled is not None:
+            spilled.close()
     return n, len(channel_map)
+
+
+class SpilledChunkIndexes:
+    """A writer's chunk indexes kept in an unlinked file instead of memory, in order, for the summary.
+
+    An indexed MCAP file's summary holds one chunk index per chunk, each with an offset per channel in
+    it; the ``mcap`` writer keeps them all as Python objects until ``finish()``. A swarm of 256 robots
+    has ~1 300 channels and a chunk a second or more: ~100 KiB of objects per chunk, a recorder that
+    grows by tens of MiB a minute. Here each index is encoded as it is made (~10 bytes per channel)
+    and appended to a temporary file that no exit leaves behind (unlinked when made); ``finish()``
+    reads them back in order. The file's bytes are the writer's own: the same records, the same order.
+    """
+
+    def __init__(self, directory: Path) -> None:
+        self._file = tempfile.TemporaryFile(dir=directory, prefix=".mcap-chunk-indexes-")
+        self.count = 0
+        self.bytes = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        b = RecordBuilder()
+        index.write(b)
+        data = b.end()
+        self._file.write(len(data).to_bytes(8, "little"))
+        self._file.write(data)
+        self.count += 1
+        self.bytes += len(data)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[_EncodedRecord]:
+        self._file.flush()
+        self._file.seek(0)
+        for _ in range(self.count):
+            n = int.from_bytes(self._file.read(8), "little")
+            yield _EncodedRecord(self._file.read(n))
+        self._file.seek(0, io.SEEK_END)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass(frozen=True)
+class _EncodedRecord:
+    """A record already encoded: ``write`` puts its bytes into the writer's builder as they are."""
+
+    data: bytes
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+_spill_refused = False  # said once per process
+
+
+def spill_chunk_indexes(writer: Writer, directory: Path) -> SpilledChunkIndexes | None:
+    """Make ``writer`` keep its chunk indexes on disk (:class:`SpilledChunkIndexes`); None (said once) if this
+    version of ``mcap`` keeps them elsewhere: the recording is the same, only the recorder's memory grows."""
+    attr = "_Writer__chunk_indices"  # the writer's own list (mcap 1.x); nothing else of it is replaced
+    global _spill_refused
+    held = getattr(writer, attr, None)
+    if not isinstance(held, list) or held:
+        if not _spill_refused:
+            _spill_refused = True
+            log.warning("mcap %s: its writer's chunk indexes are not where this recorder expects them: kept in memory "
+                        "(a long recording grows the recorder by its index; --split-duration bounds it)", _mcap_version())  # fmt: skip
+        return None
+    spilled = SpilledChunkIndexes(directory)
+    setattr(writer, attr, spilled)
+    return spilled
+
+
+def _mcap_version() -> str:
+    from importlib.metadata import version
+
+    return version("mcap")

@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from schemas.codec import Rejections, decode_data
 from schemas.keys import Keys
 from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
-from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, to_ns
+from services.record.mcap_io import MANIFEST, STATS, schema_bytes, schema_name, spill_chunk_indexes, to_ns
 
 log = logging.getLogger("swarm.record")
 QUEUE_LIMIT = 1_000_000  # samples waiting to be written; past it they are counted as overflow
@@ -109,6 +109,7 @@ class McapSink:
             self.f = open(path, "wb")
         self.files.append(path)
         self.w = Writer(self.f, chunk_size=self.s.chunk_size, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        self.spilled = spill_chunk_indexes(self.w, path.parent)  # a long recording's index waits on disk, not in memory
         self.w.start(profile="", library="bayesian-rendezvous-swarm")
         self.w.add_metadata(MANIFEST, {k: str(v) for k, v in self.s.manifest.items()})
         self.schemas: dict[str, int] = {}
@@ -152,7 +153,11 @@ class McapSink:
 
     def _close(self) -> None:
         self.w.add_metadata(STATS, _stats_metadata(self.stats))
-        self.w.finish()
+        try:
+            self.w.finish()
+        finally:
+            if self.spilled is not None:
+                self.spilled.close()
         self.f.close()
 
     def close(self) -> None:

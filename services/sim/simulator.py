@@ -27,11 +27,14 @@ from __future__ import annotations
 
 import logging
 import queue
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
+from array import array
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -81,6 +84,18 @@ class SimulatorSettings:
             raise ValueError("sensing off needs the real-time clock: in lockstep every tick carries its robot's readings")
 
 
+def pose_history(steps: int, robots: int, directory: Path | None = None) -> np.ndarray:
+    """Room for a run's poses, (steps + 1, robots, 3) [m, m, rad] float64, on an unlinked file in ``directory``
+    (default: the system's temporary folder) mapped into memory.
+
+    A real-time run's history grows with its length (256 robots at 15.6 Hz: ~330 MiB an hour): on a file, its
+    pages are the kernel's page cache, written back and reclaimed under pressure, not the process's anonymous
+    memory; the file has no name, so no exit leaves it behind. Reads and writes are those of any array."""
+    with tempfile.TemporaryFile(dir=directory, prefix=".swarm-poses-") as f:
+        f.truncate((steps + 1) * robots * 3 * 8)  # sparse: no page is written before its step
+        return np.memmap(f, dtype=np.float64, mode="r+", shape=(steps + 1, robots, 3))  # the map keeps its own descriptor
+
+
 @dataclass
 class SimResult:
     """times (T + 1,) [s]; poses (T + 1, N, 3); stats: counters; latency: tick published -> twist received [s]."""
@@ -92,7 +107,7 @@ class SimResult:
     rejections: dict[str, int] = field(default_factory=dict)
     dropped_agents: list[str] = field(default_factory=list)
     wall_seconds: float = 0.0
-    latency: list[float] = field(default_factory=list)
+    latency: np.ndarray = field(default_factory=lambda: np.empty(0))  # (twists,) [s]
     steps_planned: int = 0
     ended_early: str | None = None  # why the run stopped before its last step (None: it did not)
     outages: list[dict[str, float]] = field(default_factory=list)  # per outage: step, seconds without a route, seconds to resume
@@ -176,7 +191,7 @@ class Simulator:
         self._held: dict[str, float] = {}  # realtime: robots in deadman -> since when [s, monotonic]
         self._route_lost: float | None = None  # realtime: when the route to the swarm went [s, monotonic]
         self._route_lost_step = 0  # realtime: the step it went at
-        self.latency: list[float] = []  # lockstep: tick published -> twist received [s], per twist
+        self.latency = array("d")  # lockstep: tick published -> twist received [s], per twist (8 bytes each, not an object)
         n = len(self.names)
         self.applied = np.zeros((n, 2))
         # every robot's odom, obs and pose publications (numbered: each key's seq counts from 0); their puts are set on entry
@@ -291,15 +306,17 @@ class Simulator:
         stop: threading.Event,
         on_step: Callable[[int, float, np.ndarray], None] | None = None,
         agents_gone: threading.Event | None = None,
+        history_dir: Path | None = None,
     ) -> SimResult:
         """Run the scenario's duration (inside ``with``); ``on_step(step, t, poses (N, 3))`` after each step.
 
         agents_gone: set by a launcher once none of its agent processes can come back, so a run without
-        agents ends at once instead of after ``wait_agents``."""
+        agents ends at once instead of after ``wait_agents``. history_dir: where the poses wait
+        (:func:`pose_history`; default the system's temporary folder)."""
         self._agents_gone = agents_gone or threading.Event()
         clock = self._clock
         steps = self.s.scenario.steps
-        poses = np.empty((steps + 1, len(self.names), 3))
+        poses = pose_history(steps, len(self.names), history_dir)
         poses[0] = self.world.pose[0]
         t_start = time.monotonic()
         done = 0
@@ -337,7 +354,7 @@ class Simulator:
             self.rejections.by_reason(),
             sorted(self.dropped, key=self.index.__getitem__),  # in the swarm's order, not the order they happened to leave in
             time.monotonic() - t_start,
-            list(self.latency),
+            np.array(self.latency),
             steps,
             self.ended_early,
             list(self.outages),
