@@ -3,19 +3,16 @@ memory, every live process with its parent, session and arguments, a process tre
 
 from __future__ import annotations
 
-import platform
+import sys
 from pathlib import Path
 
 
 def cpu_model() -> str:
-    """The CPU's model name (Linux), or the platform's processor string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    """The CPU's name, family and model (:func:`services.ops.bench.cpu_name`: one home for it)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from services.ops.bench import cpu_name
+
+    return cpu_name()
 
 
 def rss(pid: int) -> int | None:

@@ -119,6 +119,39 @@ def test_the_simd_level_is_the_widest_extension(flags: set[str], level: str) -> 
     assert simd_level(flags) == level
 
 
+ZEN1_VM = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 23
+model\t\t: 1
+model name\t: AMD EPYC
+cpu MHz\t\t: 1996.250
+flags\t\t: fpu sse4_2 avx avx2
+
+processor\t: 1
+vendor_id\t: AuthenticAMD
+model name\t: not the first processor
+"""
+XEON = """processor\t: 0
+vendor_id\t: GenuineIntel
+cpu family\t: 6
+model\t\t: 106
+model name\t: Intel(R) Xeon(R) Platinum 8375C CPU @ 2.90GHz
+flags\t\t: avx2 avx512f
+"""
+
+
+@pytest.mark.parametrize(("text", "name"), [
+    (ZEN1_VM, "AMD EPYC (family 23 model 1: Zen/Zen+)"),
+    (ZEN1_VM.replace("model\t\t: 1\n", "model\t\t: 49\n"), "AMD EPYC (family 23 model 49: Zen 2)"),
+    (ZEN1_VM.replace("cpu family\t: 23", "cpu family\t: 25"), "AMD EPYC (family 25 model 1: Zen 3)"),
+    (XEON, "Intel(R) Xeon(R) Platinum 8375C CPU @ 2.90GHz (family 6 model 106)"),
+    ("processor\t: 0\nmodel name\t: Some CPU\n", "Some CPU"),
+])  # fmt: skip
+def test_the_cpu_is_named_by_its_family_and_model_too(text: str, name: str) -> None:
+    """Machines that all say "AMD EPYC" differ by a factor 1.5-2 here: a figure names which one it came from."""
+    assert runner.cpu_name(text) == name
+
+
 def test_the_real_agent_step_bench_through_the_runner(tmp_path: Path) -> None:
     """bench/agent_step.py itself, few repeats: its four headline figures land, each beside its baseline and target."""
     s = BenchSettings(names=("agent_step",), bench_dir=ROOT / "bench", out=tmp_path, extra={"agent_step": ("--repeats", "200")})

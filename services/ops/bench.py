@@ -64,22 +64,59 @@ def simd_level(flags: set[str]) -> str:
     return "baseline" if flags else "unknown"
 
 
+def _cpuinfo(text: str | None = None) -> dict[str, str]:
+    """The first processor's fields of ``/proc/cpuinfo`` (or of ``text`` in its format; empty where there is none)."""
+    out: dict[str, str] = {}
+    try:
+        for line in (Path("/proc/cpuinfo").read_text() if text is None else text).splitlines():
+            key, sep, value = line.partition(":")
+            if not sep:
+                if out:
+                    break  # the end of the first processor's block
+                continue
+            out.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    return out
+
+
+def cpu_flags() -> set[str]:
+    return set(_cpuinfo().get("flags", "").split())
+
+
+def _amd_core(family: int, model: int) -> str | None:
+    """AMD's core generation from the CPU family and model (a VM's model name is often only "AMD EPYC")."""
+    if family == 23:
+        return "Zen 2" if model >= 0x30 else "Zen/Zen+"
+    if family == 25:
+        return "Zen 4" if 0x10 <= model < 0x20 or model >= 0x60 else "Zen 3"
+    if family == 26:
+        return "Zen 5"
+    return None
+
+
+def cpu_name(cpuinfo: str | None = None) -> str:
+    """The CPU as a figure names it: its model name, family and model, which tell two CPUs of one name apart
+    (machines that all say "AMD EPYC" here differ: this one is a 2.0 GHz Zen 1, an earlier one ran the same
+    benches 1.5-2x faster), e.g. ``AMD EPYC (family 23 model 1: Zen/Zen+)``."""
+    info = _cpuinfo(cpuinfo)
+    name = info.get("model name") or platform.processor() or "unknown CPU"
+    try:
+        family, model = int(info["cpu family"]), int(info["model"])
+    except (KeyError, ValueError):
+        return name
+    core = _amd_core(family, model) if info.get("vendor_id") == "AuthenticAMD" else None
+    # no clock: it varies from one reading to the next where the CPU scales it, and a machine is one name
+    return f"{name} (family {family} model {model}{': ' + core if core else ''})"
+
+
 def machine(kernel: str | None = None) -> dict[str, Any]:
     """This machine as a figure names it: CPU model, SIMD level, cores, OS, Python and the libraries' versions, and
     the particle filter's kernel the figures were measured with (``kernel``, else ``$SWARM_KERNEL``, else auto: the
     compiled one where built)."""
     from agents.core import kernel as kernels
 
-    model, flags = platform.processor() or "unknown CPU", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and model == (platform.processor() or "unknown CPU"):
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
+    model, flags = cpu_name(), cpu_flags()
     versions = {}
     for pkg in VERSIONS:
         try:
