@@ -16,11 +16,14 @@ run exactly (tests/test_bus.py). A robot that meets a new neighbour (no fixed gr
 Hand-off (measured, ``bench/bus.py`` lockstep rate beside the alternative in the same run): readings and
 odometry land in Zenoh ring channels, stored without Python, that the loop drains once per step; a ring
 never blocks the session, and what it overwrites shows up as a gap in the publisher's sequence numbers,
-which is counted. The clock comes through a callback that only puts the raw sample on a queue, so the loop
-sleeps until the tick (one wake-up per tick: the tick's odometry and readings were published before it and
-are normally already in their rings). Only while a tick waits for inputs that have not arrived does the loop
-look at the rings again every ``INPUT_POLL`` seconds. Waking the loop from Python callbacks on readings and
-odometry too (no polling at all) measured 13 % fewer lockstep steps per second with 4 agents.
+which is counted. In lockstep the tick's own Zenoh callback steps (no thread hand-off: the tick's odometry and
+readings were published before it and are normally already in their rings), under a lock it shares with the
+loop; the loop only looks at the rings again every ``INPUT_POLL`` seconds while a tick waits for inputs that
+have not arrived, and supervises. Against the tick put on a queue for the loop to wake up to, the same runs
+alternated on a 2-core Zen 1: tick -> twist p50 2.19 against 2.36 ms with 4 agent processes and 1.05 against
+1.18 ms with 2, 270 against 261 and 518 against 476 steps/s (three rounds each). Waking the loop from Python
+callbacks on readings and odometry too (no polling at all) measured 13 % fewer lockstep steps per second with
+4 agents.
 
 - **Lockstep**: every tick goes to every robot's inbox; a robot's tick is ready once its own odometry and
   readings for it have arrived (:class:`agents.inbox.LockstepInbox`). The step for a tick runs as soon as
@@ -50,7 +53,6 @@ every robot says so and the process exits 1. SIGINT/SIGTERM: every robot publish
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -71,7 +73,6 @@ from schemas.messages import Odometry, Reading, Tick
 
 log = logging.getLogger("swarm.agent")
 CHANNEL_CAPACITY = 4096  # samples of one kind waiting in a ring; past it the oldest goes (a counted seq gap)
-CLOCK_LIMIT = 100_000  # ticks waiting for the loop; past it they are counted (clock_overflow) and dropped
 IDLE_WAIT = 0.1  # [s] the longest the loop sleeps without a tick, so a stop is seen promptly
 WAITING_NOTE = 2.0  # [s] without a simulator before the agent says what it waits for
 INPUT_POLL = 0.0005  # [s] how often the rings are looked at again while a tick waits for its inputs
@@ -143,12 +144,18 @@ class AgentRuntime:
         self.clock_rejections = _AllRejections(self.slots)
         self.orphaned = False
         self.failed = False  # a robot's controller failed MAX_FAULTS_IN_A_ROW steps in a row
-        self.clock_queue: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.stats = {"batched_steps": 0, "partial_steps": 0}  # process-wide: core calls, and those for some robots only
         self._simulator_seen = False
         self._simulator_gone_at: float | None = None
         self._said_waiting = False
         self._next_status = 0.0
+        # lockstep: the tick's callback steps (under _lock); the loop only looks again for late inputs
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._lockstep_over = False  # a stop tick or a new run seen, or the loop left: callbacks do nothing more
+        self._pending: list[deque[ReadyTick]] = [deque() for _ in self.slots]  # ready ticks not yet stepped, per robot
+        self._first_ready: dict[int, float] = {}  # tick -> when its first robot had its inputs
+        self._callback_error: BaseException | None = None
 
     @property
     def robots(self) -> list[str]:
@@ -157,11 +164,16 @@ class AgentRuntime:
     # ------------------------------------------------------------------ callbacks (never block)
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        if self.clock_queue.qsize() >= CLOCK_LIMIT:
-            for slot in self.slots:
-                slot.stats["clock_overflow"] += 1
-            return
-        self.clock_queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        """The tick's Zenoh callback: the step itself (see the module docstring), serialised with the loop."""
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        with self._lock:
+            if self._lockstep_over:
+                return
+            try:
+                self._lockstep_pass(item)
+            except BaseException as exc:  # raised again by the loop: a callback's exception would only be printed
+                self._callback_error, self._lockstep_over = exc, True
+                self._wake.set()
 
     def _on_simulator(self, sample: zenoh.Sample) -> None:
         # two assignments
@@ -320,33 +332,42 @@ class AgentRuntime:
                 slot.repeat(tick)  # the simulator re-sent the tick (after an outage): the same answer again
         return True
 
+    def _lockstep_pass(self, item: tuple[str, bytes] | None) -> None:
+        """Take a tick (if any), the rings' inputs, and step what is ready; a stop tick or a new run ends the
+        lockstep (``_lockstep_over``, and the loop is woken). Called with ``_lock`` held."""
+        if item is not None:
+            tick = self._decode_tick(*item)
+            if tick is not None and not self._take_tick(tick):
+                self._lockstep_over = True
+                self._wake.set()
+                return
+        for i, (slot, p) in enumerate(zip(self.slots, self._pending)):
+            for m in self._drain(i, "odom"):
+                slot.inbox.add_odom(m)
+            for m in self._drain(i, "obs"):
+                slot.inbox.add_obs(m)
+            p.extend(slot.inbox.ready())
+        self._step_ready(self._pending, self._first_ready)
+        self._status()
+        if item is not None and (any(self._pending) or any(slot.inbox.waiting for slot in self.slots)):
+            self._wake.set()  # a tick came before its inputs: the loop looks at the rings again every INPUT_POLL
+
     def _run_lockstep(self, stop: threading.Event) -> None:
         started = time.monotonic()
-        pending: list[deque[ReadyTick]] = [deque() for _ in self.slots]  # ready ticks not yet stepped, per robot
-        first_ready: dict[int, float] = {}  # tick -> when its first robot had its inputs
-        while not stop.is_set() and not self.failed and self._supervise(started):
-            waiting = any(p for p in pending) or any(slot.inbox.waiting for slot in self.slots)
-            try:
-                # sleep until the next tick; while one waits for its inputs, look at the rings again soon
-                item: tuple[str, bytes] | None = self.clock_queue.get(timeout=INPUT_POLL if waiting else IDLE_WAIT)
-            except queue.Empty:
-                item = None
-            while item is not None:
-                tick = self._decode_tick(*item)
-                if tick is not None and not self._take_tick(tick):
-                    return
-                try:
-                    item = self.clock_queue.get_nowait()
-                except queue.Empty:
-                    item = None
-            for i, (slot, p) in enumerate(zip(self.slots, pending)):
-                for m in self._drain(i, "odom"):
-                    slot.inbox.add_odom(m)
-                for m in self._drain(i, "obs"):
-                    slot.inbox.add_obs(m)
-                p.extend(slot.inbox.ready())
-            self._step_ready(pending, first_ready)
-            self._status()
+        try:
+            while not stop.is_set() and not self.failed and self._supervise(started):
+                waiting = any(p for p in self._pending) or any(slot.inbox.waiting for slot in self.slots)
+                self._wake.wait(INPUT_POLL if waiting else IDLE_WAIT)
+                self._wake.clear()
+                with self._lock:
+                    if self._lockstep_over:
+                        break
+                    self._lockstep_pass(None)
+        finally:
+            with self._lock:  # no callback steps after this: the publishers go next
+                self._lockstep_over = True
+        if self._callback_error is not None:
+            raise self._callback_error
 
     def _step_ready(self, pending: list[deque[ReadyTick]], first_ready: dict[int, float]) -> None:
         """Step every tick some robots are ready for, oldest first, once no robot still waiting

@@ -28,7 +28,7 @@ from schemas.messages import NeighborBelief, Tick, Twist
 
 log = logging.getLogger("swarm.agent")
 MAX_SEQ_JUMP = 100_000  # a sequence number this far ahead is a restarted or foreign publisher, not lost messages
-COUNTERS = ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom", "clock_overflow",
+COUNTERS = ("periods", "steps", "missed_periods", "stale_odom_stops", "seq_gaps", "seq_jumps", "readings_without_odom",
             "answers_repeated", "stale_stops", "stale_restarts", "stopped_steps", "controller_faults")  # fmt: skip
 # A twist beyond these from a plugin's controller or law is a fault, not a command (no robot this system drives comes
 # near: the Khepera III's wheels stop at 0.3 m/s); the built-in laws are not bounded here (a rendezvous law sums over
