@@ -14,6 +14,8 @@ import pytest
 from services.ops import bench as runner
 from services.ops.bench import BenchSettings, simd_level
 
+HERE = runner.machine_slug(runner.machine())  # this machine's reports folder under runs/
+
 ROOT = Path(__file__).resolve().parents[1]
 SWARM = [sys.executable, "-m", "services.cli"]
 
@@ -50,10 +52,10 @@ def test_the_runner_collects_figures_says_which_bench_failed_and_keeps_every_rep
                          cwd=tmp_path, timeout=120)  # fmt: skip
     print(res.stdout[-1500:])
     assert res.returncode == 1, res.stdout + res.stderr  # real.py exited 3
-    assert "FAILED real: exit status 3 (its report: " in res.stdout and (d / "runs" / "real-quick.failed.txt").exists()
+    assert "FAILED real: exit status 3 (its report: " in res.stdout and (d / "runs" / HERE / "real-quick.failed.txt").exists()
     assert "targets missed (2)" in res.stdout and "agent_step: hosted, per robot" in res.stdout
     assert "  agent_step: quick" in res.stdout  # its report streamed, --quick passed on
-    assert (d / "runs" / "agent_step-quick.txt").read_text().splitlines() == ["measuring", "quick"]
+    assert (d / "runs" / HERE / "agent_step-quick.txt").read_text().splitlines() == ["measuring", "quick"]
     data = json.loads((d / "results.json").read_text())
     (run,) = data["runs"]
     m = run["machine"]
@@ -77,14 +79,16 @@ def test_a_second_run_replaces_its_machines_benches_and_keeps_another_machines(t
     with open(log, "w") as echo:
         assert runner.run(s, echo) == 0
         assert runner.run(BenchSettings(names=("agent_step", "real"), bench_dir=d, out=out, kernel="numpy"), echo) == 1
-        first = (out / "runs" / "agent_step.txt").read_text()
+        first = (out / "runs" / HERE / "agent_step.txt").read_text()
         (d / "agent_step.py").write_text("raise SystemExit(5)\n")  # agent_step now fails: its good figures stay
         assert runner.run(s, echo) == 1
-        assert (out / "runs" / "agent_step.txt").read_text() == first and (out / "runs" / "agent_step.failed.txt").exists()
+        assert (out / "runs" / HERE / "agent_step.txt").read_text() == first and (out / "runs" / HERE / "agent_step.failed.txt").exists()
         (d / "agent_step.py").write_text(GOOD)
         real = runner.machine()
         monkeypatch.setattr(runner, "machine", lambda kernel=None: {**real, "cpu": "Intel(R) Xeon(R) Test CPU", "simd": "AVX-512"})
         assert runner.run(s, echo) == 0
+        assert list((out / "runs" / "intel-r-xeon-r-test-cpu").glob("agent_step*.txt")), "another machine's reports in its own folder"
+        assert (out / "runs" / HERE / "agent_step.txt").read_text() == first, "... not over this machine's"
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [b["rc"] for b in runs[0]["benches"]] == [0, 3]  # agent_step's good run, real's failure (it has no good one)
     assert [(r["machine"]["cpu"], [b["name"] for b in r["benches"]]) for r in runs] == [
@@ -180,5 +184,5 @@ def test_a_run_on_the_compiled_kernel_sits_beside_the_numpy_run_of_the_same_mach
         assert runner.run(BenchSettings(names=("agent_step",), bench_dir=d, kernel="compiled", out=d), echo) == 0
     runs = json.loads((d / "results.json").read_text())["runs"]
     assert [r["machine"]["kernel"] for r in runs] == ["numpy", "compiled"]
-    assert (d / "runs" / "agent_step.txt").exists() and (d / "runs" / "agent_step-compiled.txt").exists()
+    assert (d / "runs" / HERE / "agent_step.txt").exists() and (d / "runs" / HERE / "agent_step-compiled.txt").exists()
     assert "filter kernel numpy" in (d / "results.md").read_text() and "filter kernel compiled" in (d / "results.md").read_text()

@@ -12,7 +12,7 @@ HELP = "run the benchmarks (all, a subset, or --quick), write bench/results.json
 DESCRIPTION = (
     "Runs each benchmark script of the checkout's bench/ directory (agent_step, real, bus, agent_host; --quick: "
     "agent_step, real and bus with their own --quick, about two minutes on 2 cores) as a fresh interpreter, one after the "
-    "other, its report on the terminal and in bench/runs/NAME.txt (NAME-quick.txt; with the compiled kernel NAME-compiled.txt, NAME-quick-compiled.txt). Each figure is written beside its baseline "
+    "other, its report on the terminal and in bench/runs/MACHINE/NAME.txt (MACHINE: the CPU as the machine line names it, e.g. amd-epyc-family-23-model-1-zen-zen; NAME-quick.txt; with the compiled kernel NAME-compiled.txt, NAME-quick-compiled.txt). Each figure is written beside its baseline "
     "measured in the same run and its target (met or missed) to bench/results.json, under the machine it was measured "
     "on (CPU model, SIMD level, cores, Python and library versions, date), and as the markdown tables of "
     "bench/results.md. A machine's new run replaces its previous one of the same mode and keeps the other machines' "

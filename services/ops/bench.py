@@ -5,7 +5,7 @@ was measured on.
 A benchmark is a script ``bench/<name>.py`` of the project's checkout; each one prints its report and, through
 ``bench/figures.py``, appends its headline figures as JSON lines to the file named in ``SWARM_BENCH_FIGURES``.
 This runner starts each as a fresh interpreter (``--quick`` passed on when asked), streams its report to the
-terminal and to ``<out>/runs/<name>.txt``, and collects the figures. ``results.json`` holds one run per machine
+terminal and to ``<out>/runs/<machine>/<name>.txt``, and collects the figures. ``results.json`` holds one run per machine
 and mode (CPU model, cores and quick or full): a new run replaces that machine's previous one and keeps the
 others', so an AMD and an Intel figure sit side by side in the tables.
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -136,6 +137,12 @@ def _kernel_name(kernels: Any, choice: str | None) -> str:
         return choice or os.environ.get(kernels.ENV, "?")
 
 
+def machine_slug(m: dict[str, Any]) -> str:
+    """A folder name for a machine's reports: its CPU's name, lower case, runs of other characters as one ``-``
+    (``AMD EPYC (family 23 model 1: Zen/Zen+)`` -> ``amd-epyc-family-23-model-1-zen-zen``)."""
+    return re.sub(r"[^a-z0-9]+", "-", str(m["cpu"]).lower()).strip("-") or "unknown-cpu"
+
+
 def machine_line(m: dict[str, Any]) -> str:
     v = m["versions"]
     return (f"{m['cpu']} ({m['simd']}), {m['cores']} cores; Python {m['python']}, numpy {v.get('numpy')}, "
@@ -216,7 +223,7 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
     m = machine(s.kernel)
     started = datetime.now(timezone.utc)
     echo.write(f"swarm bench: {', '.join(names)} ({'quick' if s.quick else 'full'}) on {machine_line(m)}\n")
-    runs_dir = s.out / "runs"
+    runs_dir = s.out / "runs" / machine_slug(m)  # one folder per machine: another machine's reports are never replaced
     runs_dir.mkdir(parents=True, exist_ok=True)
     benches = []
     reports: dict[str, Path] = {}
@@ -233,7 +240,8 @@ def run(s: BenchSettings, echo: IO[str] = sys.stdout) -> int:
         reports[name] = partial.replace(report if b["ok"] else report.with_suffix(".failed.txt"))
         benches.append(b)
         echo.write(f"[{len(benches)}/{len(names)}] {name}: exit {b['rc']}, {len(b['figures'])} figures, {b['wall_s']:.0f} s\n")
-    this = {"machine": m, "mode": "quick" if s.quick else "full", "date": started.strftime("%Y-%m-%d %H:%M UTC"), "benches": benches}
+    this = {"machine": m, "mode": "quick" if s.quick else "full", "date": started.strftime("%Y-%m-%d %H:%M UTC"), "benches": benches,
+            "reports": str(runs_dir.relative_to(s.out))}  # fmt: skip
     path = s.out / "results.json"
     runs = []
     for r in load_runs(path):
