@@ -24,6 +24,11 @@ RobotId = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN, description="robot n
 Seq = Annotated[int, msgspec.Meta(ge=0, description="per-publisher sequence number")]
 Step = Annotated[int, msgspec.Meta(ge=0, description="lockstep step")]
 ANGLE_TOL = 1e-6
+ANGLE_MAX = math.pi + ANGLE_TOL
+# The checks' fast path: a sum of the fields is finite only if every field is (NaN and infinities spread through
+# a sum; a sum that overflows only sends a message down the slow path, which names the field at fault or passes):
+# one addition chain and one test per message instead of a lookup and a test per field (3 -> ~1 us a message).
+_isfinite = math.isfinite
 
 
 def _finite(msg: msgspec.Struct, *names: str) -> None:
@@ -36,7 +41,7 @@ def _finite(msg: msgspec.Struct, *names: str) -> None:
 def _angle(msg: msgspec.Struct, *names: str) -> None:
     for n in names:
         v = getattr(msg, n)
-        if abs(v) > math.pi + ANGLE_TOL:
+        if abs(v) > ANGLE_MAX:
             raise ValueError(f"field `{n}` must be an angle in (-pi, pi], got {v!r}")
 
 
@@ -59,8 +64,9 @@ class Pose(_Msg):
     source: Literal["sim", "tracker", "replay"] = "sim"
 
     def __post_init__(self) -> None:
-        _finite(self, "t", "x", "y", "theta")
-        _angle(self, "theta")
+        if not _isfinite(self.t + self.x + self.y + self.theta) or abs(self.theta) > ANGLE_MAX:  # the fast path: one test
+            _finite(self, "t", "x", "y", "theta")
+            _angle(self, "theta")
 
 
 class Reading(_Msg):
@@ -73,10 +79,12 @@ class Reading(_Msg):
     bearing: float
 
     def __post_init__(self) -> None:
-        _finite(self, "t", "range", "bearing")
+        if not _isfinite(self.t + self.range + self.bearing):
+            _finite(self, "t", "range", "bearing")
         if self.range < 0:
             raise ValueError(f"field `range` must be >= 0 m, got {self.range!r}")
-        _angle(self, "bearing")
+        if abs(self.bearing) > ANGLE_MAX:
+            _angle(self, "bearing")
 
 
 class RangeBearing(_Msg):
@@ -115,8 +123,9 @@ class Odometry(_Msg):
     tick: Step | None = None
 
     def __post_init__(self) -> None:
-        _finite(self, "t", "u", "omega", "x", "y", "theta")
-        _angle(self, "theta")
+        if not _isfinite(self.t + self.u + self.omega + self.x + self.y + self.theta) or abs(self.theta) > ANGLE_MAX:
+            _finite(self, "t", "u", "omega", "x", "y", "theta")
+            _angle(self, "theta")
 
 
 class Twist(_Msg):
@@ -133,7 +142,8 @@ class Twist(_Msg):
     tick: Step | None = None
 
     def __post_init__(self) -> None:
-        _finite(self, "t", "u", "omega")
+        if not _isfinite(self.t + self.u + self.omega):
+            _finite(self, "t", "u", "omega")
 
 
 class NeighborBelief(_Msg):
@@ -150,7 +160,8 @@ class NeighborBelief(_Msg):
     ess: float
 
     def __post_init__(self) -> None:
-        _finite(self, "x", "y", "cov_xx", "cov_xy", "cov_yy", "ess")
+        if not _isfinite(self.x + self.y + self.cov_xx + self.cov_xy + self.cov_yy + self.ess):
+            _finite(self, "x", "y", "cov_xx", "cov_xy", "cov_yy", "ess")
 
 
 class Belief(_Msg):

@@ -229,19 +229,25 @@ class Simulator:
         obs: the world's readings of this instant (:meth:`World.sense`)."""
         w = self.world
         t = w.t
-        pose = w.pose[0]
+        # Python floats and the readings grouped by observer once per instant, not numpy scalars and an
+        # obs.agent == i pass per robot: the messages are the same, built in ~half the time (bench/simulator.py)
+        poses = w.pose[0].tolist()
+        applied = np.asarray(self.applied, dtype=float).tolist()
+        per_robot: list[list[Reading]] = [[] for _ in self.names]
+        if self.s.sensing and len(obs.agent):
+            order = np.argsort(obs.agent, kind="stable")  # each observer's readings in the world's order
+            agents = obs.agent[order].tolist()
+            neighbors = w.slot_neighbor[obs.agent[order], obs.slot[order]].tolist()
+            for a, k, (r, b) in zip(agents, neighbors, obs.z[order].tolist()):
+                per_robot[a].append(Reading(neighbor=self.names[k], t=t, range=r, bearing=b))
         out: list[tuple[int, str, Odometry | RangeBearing | Pose]] = []
         for i, name in enumerate(self.names):
             pubs = self._out[name]
-            x, y, th = (float(v) for v in pose[i])
-            u, om = self.applied[i]
-            out.append((i, "odom", pubs["odom"].next(robot=name, t=t, u=float(u), omega=float(om), x=x, y=y, theta=th, tick=tick)))  # type: ignore[arg-type]
+            x, y, th = poses[i]
+            u, om = applied[i]
+            out.append((i, "odom", pubs["odom"].next(robot=name, t=t, u=u, omega=om, x=x, y=y, theta=th, tick=tick)))  # type: ignore[arg-type]
             if self.s.sensing:
-                readings = [
-                    Reading(neighbor=self.names[int(w.slot_neighbor[i, obs.slot[m]])], t=t, range=float(obs.z[m, 0]), bearing=float(obs.z[m, 1]))
-                    for m in np.flatnonzero(obs.agent == i)
-                ]
-                out.append((i, "obs", pubs["obs"].next(robot=name, t=t, readings=readings, tick=tick)))  # type: ignore[arg-type]
+                out.append((i, "obs", pubs["obs"].next(robot=name, t=t, readings=per_robot[i], tick=tick)))  # type: ignore[arg-type]
             out.append((i, "pose", pubs["pose"].next(robot=name, t=t, x=x, y=y, theta=th, source="sim")))  # type: ignore[arg-type]
         return out
 
