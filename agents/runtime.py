@@ -161,7 +161,7 @@ class AgentRuntime:
     def robots(self) -> list[str]:
         return [slot.robot for slot in self.slots]
 
-    # ------------------------------------------------------------------ callbacks (never block)
+    # ------------------------------------------------------------------ callbacks (the tick's steps; the others never block)
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         """The tick's Zenoh callback: the step itself (see the module docstring), serialised with the loop."""
@@ -349,15 +349,18 @@ class AgentRuntime:
             p.extend(slot.inbox.ready())
         self._step_ready(self._pending, self._first_ready)
         self._status()
-        if item is not None and (any(self._pending) or any(slot.inbox.waiting for slot in self.slots)):
+        if item is not None and self._waiting():
             self._wake.set()  # a tick came before its inputs: the loop looks at the rings again every INPUT_POLL
+
+    def _waiting(self) -> bool:
+        """Some robot holds a ready tick not yet stepped, or a tick whose inputs have not all arrived."""
+        return any(self._pending) or any(slot.inbox.waiting for slot in self.slots)
 
     def _run_lockstep(self, stop: threading.Event) -> None:
         started = time.monotonic()
         try:
             while not stop.is_set() and not self.failed and self._supervise(started):
-                waiting = any(p for p in self._pending) or any(slot.inbox.waiting for slot in self.slots)
-                self._wake.wait(INPUT_POLL if waiting else IDLE_WAIT)
+                self._wake.wait(INPUT_POLL if self._waiting() else IDLE_WAIT)
                 self._wake.clear()
                 with self._lock:
                     if self._lockstep_over:
