@@ -9,21 +9,18 @@ from pathlib import Path
 
 def cpu_model() -> str:
     """The CPU's name, family and model (:func:`services.ops.bench.cpu_name`: one home for it)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    root = str(Path(__file__).resolve().parents[1])
+    if root not in sys.path:  # a bench run from anywhere: the project's services beside bench/
+        sys.path.insert(0, root)
     from services.ops.bench import cpu_name
 
     return cpu_name()
 
 
 def rss(pid: int) -> int | None:
-    """Resident memory [bytes] of ``pid``, or None when it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
+    """Resident memory [bytes] of ``pid``, or None when it is gone (:func:`memory`'s first half)."""
+    m = memory(pid)
+    return None if m is None else m[0]
 
 
 def memory(pid: int) -> tuple[int, int] | None:

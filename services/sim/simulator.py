@@ -232,7 +232,7 @@ class Simulator:
         # Python floats and the readings grouped by observer once per instant, not numpy scalars and an
         # obs.agent == i pass per robot: the messages are the same, built in ~half the time (bench/simulator.py)
         poses = w.pose[0].tolist()
-        applied = np.asarray(self.applied, dtype=float).tolist()
+        applied = self.applied.tolist()  # (N, 2) float64: every path that sets it stacks float arrays
         per_robot: list[list[Reading]] = [[] for _ in self.names]
         if self.s.sensing and len(obs.agent):
             order = np.argsort(obs.agent, kind="stable")  # each observer's readings in the world's order
