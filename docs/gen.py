@@ -50,8 +50,12 @@ def cli_reference() -> str:
     lines += [f"| [`swarm {m.NAME}`](#swarm-{m.NAME}) | {m.HELP} |" for m in mods]
     lines += ["", "## swarm", "", "```text", _help(parser).rstrip(), "```", ""]
     for m in mods:
-        lines += [f"## swarm {m.NAME}", "", m.HELP[0].upper() + m.HELP[1:] + ".", "", "```text",
-                  _help(sub.choices[m.NAME]).rstrip(), "```", ""]
+        cmd = sub.choices[m.NAME]
+        lines += [f"## swarm {m.NAME}", "", m.HELP[0].upper() + m.HELP[1:] + ".", "", "```text", _help(cmd).rstrip(), "```", ""]
+        # a command with its own commands (swarm ros2 robot|tracker|view): each one's --help too
+        nested = next((a for a in cmd._actions if isinstance(a, argparse._SubParsersAction)), None)
+        for name, subcmd in (nested.choices.items() if nested is not None else ()):
+            lines += [f"### swarm {m.NAME} {name}", "", "```text", _help(subcmd).rstrip(), "```", ""]
     return "\n".join(lines)
 
 

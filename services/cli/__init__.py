@@ -40,6 +40,7 @@ COMMANDS = (
     "tracker",
     "sense",
     "gateway",
+    "ros2",
     "fake_swistrack",
     "fake_khepera",
     "fake_lab",

@@ -66,6 +66,14 @@ class IdentitySettings(Settings, frozen=True, kw_only=True, forbid_unknown_field
             raise ValueError("--associate needs each robot's starting position: --initial ROBOT=X,Y")
 
 
+def to_arena(f: FrameSettings, x: float, y: float, theta: float) -> tuple[float, float, float] | None:
+    """A pose [m, m, rad] in the tracker's frame -> the arena's; None for a non-finite one (overflowed)."""
+    x, y = x - f.origin[0], y - f.origin[1]
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+        return None
+    return x, y, float(wrap_angle(f.heading_offset + f.heading_sign * theta))
+
+
 @dataclass(frozen=True)
 class Blob:
     """One tracked blob: the tracker's ``id`` for it (None: it has none), position ``x, y`` [m] and heading
@@ -94,11 +102,7 @@ class PoseMapper:
         self._number = None
 
     def _arena(self, b: Blob) -> tuple[float, float, float] | None:
-        f = self.frame
-        x, y = b.x - f.origin[0], b.y - f.origin[1]
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(b.theta)):
-            return None
-        return x, y, float(wrap_angle(f.heading_offset + f.heading_sign * b.theta))
+        return to_arena(self.frame, b.x, b.y, b.theta)
 
     def _numbered(self, number: int | None) -> bool:
         """Frame-number accounting; False for a frame to drop (the same number again)."""

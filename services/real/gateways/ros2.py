@@ -1,0 +1,224 @@
+"""``swarm ros2 robot``: one ROS 2 robot behind its robot's keys: our ``cmd_vel`` -> its ``cmd_vel``, its ``odom`` -> our ``odom``.
+
+A gateway is a protocol, a link and the drive model, as the Khepera III's: the ROS 2 messages in CDR
+(:mod:`services.real.protocols.ros2`, sans-IO), a ROS 2 node on our Zenoh session
+(:class:`~services.real.links.ros2.RosNode`: rmw_zenoh natively, or DDS through zenoh-plugin-ros2dds),
+and every command from the one :class:`~services.real.drive.DriveModel`. A ROS 2 base takes a twist, not
+wheel speeds, so the drive model's wheel command (deadman, per-wheel velocity limit with the curvature
+kept, acceleration limit on the command's own clock) goes out as the twist of those wheels:
+``u = (l + r) / 2``, ``omega = (r - l) / axle``. A twist is sent as it arrives (at most one per
+``min_period``); every ``1 / rate`` seconds, twists or none, the drive model's command is sent again (the
+deadman is looked at there: a lost agent's robot gets zero within a period of ``cmd_timeout``). Zero on every
+exit it can catch; :func:`stop_robot` is the launcher's last resort for a gateway that died without one.
+
+The robot's ``nav_msgs/Odometry`` becomes our ``Odometry``: the measured body twist and the pose in its
+odometry frame, stamped with our clock on arrival (a ROS 2 robot may stamp in its own time base, e.g. a
+simulator's). A payload that is not the type's CDR, or holds NaN, is counted (``malformed_odometry``) and
+dropped, never a crash.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from contextlib import ExitStack
+from typing import Annotated, Literal
+
+import msgspec
+import zenoh
+
+from schemas.codec import CODECS, Publication, Rejections
+from schemas.keys import Keys
+from services.config.settings import Name, Seconds
+from services.real.drive import DriveModel, DriveSettings
+from services.real.links.ros2 import RosNode, RosPublisher
+from services.real.protocols.ros2 import ODOMETRY, TRANSPORTS, TWIST, TWIST_STAMPED, CdrError, Transport, decode_odometry, encode_twist, qualify
+
+log = logging.getLogger("swarm.ros2")
+COUNTERS = ("periods", "late_periods", "twist_commands", "arrival_commands", "odometry", "malformed_odometry")
+WAKE_SLICE = 0.05  # [s] the longest the drive loop waits for a twist before it looks at its stop event
+Domain = Annotated[int, msgspec.Meta(ge=0, le=232, description="ROS_DOMAIN_ID")]
+assert TRANSPORTS == ("rmw_zenoh", "dds")
+
+
+class Ros2RobotOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Everything about driving a ROS 2 robot but its name: the lab file's ``[gateway]`` of a ``kind = "ros2"`` robot.
+
+    The drive's limits (:class:`DriveSettings`: axle [m], max_speed [m/s per wheel], max_accel, cmd_timeout);
+    ``namespace`` the robot's ROS 2 namespace ("" -> ``/<robot>``); ``cmd_vel``, ``odom`` its topics (relative to
+    the namespace unless they start with ``/``); ``twist``: ``plain`` (``geometry_msgs/Twist``: TurtleBot, e-puck2)
+    or ``stamped`` (``TwistStamped``: ros2_control's diff_drive_controller from Jazzy on); ``transport``; ``domain``
+    (ROS_DOMAIN_ID); ``rate`` [Hz] periodic commands; ``min_period`` [s] the shortest time between two commands."""
+
+    namespace: str = ""
+    cmd_vel: str = "cmd_vel"
+    odom: str = "odom"
+    twist: Literal["plain", "stamped"] = "plain"
+    frame_id: str = "base_link"
+    transport: Transport = "rmw_zenoh"
+    domain: Domain = 0
+    rate: Annotated[float, msgspec.Meta(ge=1.0, le=500.0)] = 20.0
+    min_period: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    status_every: Seconds = 10.0
+
+    def __post_init__(self) -> None:
+        if self.rate * self.cmd_timeout < 2.0:
+            raise ValueError(f"rate {self.rate:g} Hz looks at the {self.cmd_timeout:g} s deadman less than twice within it: "
+                             f"give rate >= {2.0 / self.cmd_timeout:g} Hz or a longer cmd_timeout")  # fmt: skip
+        if self.min_period > 1.0 / self.rate:
+            raise ValueError(f"min_period {self.min_period:g} s is longer than the command period of {1.0 / self.rate:g} s")
+        if self.namespace:
+            qualify(self.namespace, "x")  # a bad namespace is refused here, not at the first command
+
+
+class Ros2GatewaySettings(Ros2RobotOptions, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """``swarm ros2 robot``'s settings: the robot's bus name, the swarm, the options."""
+
+    robot: Name
+    swarm: Name = "demo"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        try:
+            self.topics()
+        except ValueError as exc:
+            raise ValueError(f"robot {self.robot}: {exc} (give its ROS 2 namespace: namespace = \"/r_0\")") from None
+
+    def topics(self) -> tuple[str, str]:
+        """The robot's fully qualified ``cmd_vel`` and ``odom`` topics."""
+        ns = self.namespace or f"/{self.robot}"
+        return qualify(ns, self.cmd_vel), qualify(ns, self.odom)
+
+    @property
+    def twist_type(self) -> str:
+        return TWIST_STAMPED if self.twist == "stamped" else TWIST
+
+
+def twist_of(s: DriveSettings, wheels: tuple[float, float]) -> tuple[float, float]:
+    """Wheel speeds (left, right) [m/s] -> the body twist (u [m/s], omega [rad/s]) a ROS 2 base is sent."""
+    left, right = wheels
+    return 0.5 * (left + right), (right - left) / s.axle
+
+
+class Ros2Gateway:
+    """The ``swarm ros2 robot`` service on an open Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, s: Ros2GatewaySettings) -> None:
+        self.session = session
+        self.s = s
+        self.keys = Keys(s.swarm)
+        self.rejections = Rejections()
+        self.stats = {k: 0 for k in COUNTERS}
+        self.drive = DriveModel(s, 1.0 / s.rate)
+        self._lock = threading.Lock()
+        self._arrived = threading.Event()
+        self._odom: Publication | None = None
+        self._malformed_noted = -float("inf")
+
+    def counters(self) -> dict[str, int]:
+        """The gateway's counters, its drive model's, and the twists refused (bad payloads and non-finite values)."""
+        with self._lock:
+            drive = dict(self.drive.stats)
+        return {**self.stats, **drive, "rejected_twists": self.rejections.total + drive["rejected_twists"]}
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=self.s.robot)
+        if twist is not None:
+            with self._lock:
+                taken = self.drive.twist(twist.u, twist.omega, time.monotonic())
+            if taken:
+                self._arrived.set()
+
+    def _on_odom(self, payload: bytes, key: str) -> None:
+        try:
+            o = decode_odometry(payload)
+        except CdrError as exc:
+            self.stats["malformed_odometry"] += 1
+            now = time.monotonic()
+            if now - self._malformed_noted >= 5.0:
+                self._malformed_noted = now
+                log.warning("%s: dropped malformed odometry on %s (%d so far): %s", self.s.robot, key, self.stats["malformed_odometry"], exc)
+            return
+        if self._odom is not None:
+            self._odom.send(robot=self.s.robot, t=time.time(), u=o.u, omega=o.omega, x=o.x, y=o.y, theta=o.theta)
+            self.stats["odometry"] += 1
+
+    def _send(self, pub: RosPublisher, wheels: tuple[float, float]) -> None:
+        u, omega = twist_of(self.s, wheels)
+        pub.publish(encode_twist(u, omega, stamped=self.s.twist == "stamped", t=time.time(), frame_id=self.s.frame_id))
+
+    def run(self, stop: threading.Event) -> dict[str, int]:
+        cmd_topic, odom_topic = self.s.topics()
+        with ExitStack() as stack:
+            odom_pub = stack.enter_context(self.session.declare_publisher(self.keys.odom(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
+            self._odom = Publication("odom", odom_pub.put)
+            node = RosNode(self.session, stack, self.s.transport, self.s.domain, self.s.namespace or f"/{self.s.robot}", f"swarm_gateway_{self.s.robot.replace('-', '_')}")
+            twist_pub = node.publisher(cmd_topic, self.s.twist_type)
+            node.subscription(odom_topic, ODOMETRY, self._on_odom)
+            stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self._on_cmd))
+            stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.s.robot, "gateway")))
+            try:
+                self._drive(twist_pub, stop)
+            finally:
+                with self._lock:
+                    zero = self.drive.stop(time.monotonic())
+                self._send(twist_pub, zero)  # whatever ended the loop, the robot is told to stop
+            self._odom = None
+        counters = self.counters()
+        log.info("%s: ros2 gateway final: %s", self.s.robot, counters)
+        return counters
+
+    def _drive(self, pub: RosPublisher, stop: threading.Event) -> None:
+        period = 1.0 / self.s.rate
+        with self._lock:
+            self._send(pub, self.drive.stop(time.monotonic()))  # a robot may still have an old command: zero first
+        next_at = time.monotonic() + period
+        last_cmd = -float("inf")
+        status_at = time.monotonic() + self.s.status_every
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= status_at:
+                status_at = now + self.s.status_every
+                log.info("%s: ros2 gateway status: %s", self.s.robot, self.counters())
+            if now < next_at:
+                if self._arrived.is_set():
+                    if now >= last_cmd + self.s.min_period:
+                        self._arrived.clear()
+                        with self._lock:
+                            wheels = self.drive.command(time.monotonic())
+                        last_cmd = time.monotonic()
+                        self._send(pub, wheels)
+                        self.stats["twist_commands"] += 1
+                        self.stats["arrival_commands"] += 1
+                        continue
+                    stop.wait(min(last_cmd + self.s.min_period, next_at) - now)  # held by min_period
+                else:
+                    self._arrived.wait(min(next_at - now, WAKE_SLICE))
+                continue
+            if now - next_at > period:
+                self.stats["late_periods"] += 1
+                next_at = now
+            next_at += period
+            self.stats["periods"] += 1
+            self._arrived.clear()
+            with self._lock:
+                wheels = self.drive.command(time.monotonic())
+            last_cmd = time.monotonic()
+            self._send(pub, wheels)
+            self.stats["twist_commands"] += 1
+
+
+def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3) -> None:
+    """The last resort for a robot whose gateway died without its exit (SIGKILL, a crash): zero twists on its
+    ``cmd_vel``, taken from the drive model like every command, from a node of ``session`` (a few times: the
+    robot's subscription may be a moment away on the router)."""
+    cmd_topic, _ = s.topics()
+    with ExitStack() as stack:
+        node = RosNode(session, stack, s.transport, s.domain, s.namespace or f"/{s.robot}", f"swarm_stop_{s.robot.replace('-', '_')}")
+        pub = node.publisher(cmd_topic, s.twist_type)
+        zero = DriveModel(s, 1.0 / s.rate).stop(time.monotonic())
+        for _ in range(repeats):
+            u, omega = twist_of(s, zero)
+            pub.publish(encode_twist(u, omega, stamped=s.twist == "stamped", t=time.time(), frame_id=s.frame_id))
+            time.sleep(0.05)
