@@ -37,18 +37,18 @@ chromium:
 # the edit loop: every test but those marked slow, docker, browser or realtime (pyproject.toml says what each
 # means); `make test` below, what CI runs, still runs them all
 FAST := not slow and not docker and not browser and not realtime
-TEST_ENV = SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD)
+TEST_ENV = SWARM_MCAP_CHECK=$(MCAP_CHECK) SWARM_ZENOHD=$(ZENOHD) SWARM_ROS2_ROBOT=$(ROS2_ROBOT) SWARM_ROS2DDS=$(ROS2DDS)
 
-# the test suite's one-time builds: the Rust MCAP reader and zenohd (cached outside the clone); the
+# the test suite's one-time builds: the Rust MCAP reader, zenohd and the ROS 2 side's (cached outside the clone); the
 # container images are built by the tests that use them (make image, make zenohd-image: cached layers).
 # Two passes: the fast tests on two workers (pytest-xdist; they mostly wait on the processes they start:
 # 160 s instead of 300 on 2 cores), then the rest one at a time (their substance is wall-clock time, a
 # container engine or a long run: a second worker beside them would be a load they were not written for)
-test: $(STAMP) mcap-check zenohd chromium
+test: $(STAMP) mcap-check zenohd chromium ros2-robot ros2dds
 	$(TEST_ENV) $(BIN)/python -m pytest -q -n 2 -m "$(FAST)" --durations=10
 	$(TEST_ENV) $(BIN)/python -m pytest -q -m "not ($(FAST))" --durations=25
 
-test-fast: $(STAMP) mcap-check zenohd
+test-fast: $(STAMP) mcap-check zenohd ros2-robot ros2dds
 	$(TEST_ENV) $(BIN)/python -m pytest -q -n 2 -m "$(FAST)"
 
 # the docs site into site/ (not tracked): the generated pages are rewritten first (docs/gen.py), then built
@@ -115,8 +115,9 @@ image: base-image wheelhouse
 # the standalone Zenoh router, a one-time build kept outside the clone
 zenohd: $(ZENOHD)
 
+# built in the ROS 2 side's target directory (below): the dependencies it shares with them compile once
 $(ZENOHD):
-	$(CARGO) install zenohd --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
+	CARGO_TARGET_DIR=$(ZENOH_TARGET) $(CARGO) install zenohd --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
 
 # zenohd in a container (swarm compose --router zenohd): the binary above on the same base
 ZENOHD_IMAGE ?= bayesian-rendezvous/zenohd:$(ZENOHD_VERSION)
@@ -126,3 +127,26 @@ zenohd-image: zenohd base-image
 		-t $(ZENOHD_IMAGE) $(CACHE)/zenohd-context >/dev/null && \
 	docker image prune --force --filter label=org.opencontainers.image.title=bayesian-rendezvous-zenohd >/dev/null && \
 	echo "zenohd-image: $(ZENOHD_IMAGE), $$(docker image inspect -f '{{.Size}}' $(ZENOHD_IMAGE) | awk '{printf "%.0f MB", $$1/1e6}')"
+
+# The ROS 2 tests' one-time Rust builds, kept outside the clone in one cargo target directory (zenoh and its
+# dependencies compile once for both where their features agree): the test robot on hiroz (tests/ros2_rs), an
+# rmw_zenoh implementation we did not write, and zenoh-plugin-ros2dds (zenohd's own version, built from its
+# published package with its own Cargo.lock) for robots on DDS; cyclors, inside it, builds Cyclone DDS with cmake
+# and bindgen (libclang), installed with apt when missing and this is root.
+ZENOH_TARGET := $(CACHE)/zenoh-target
+ROS2_ROBOT := $(ZENOH_TARGET)/release/swarm-ros2-robot
+ROS2DDS := $(ZENOH_TARGET)/release/libzenoh_plugin_ros2dds.so
+.PHONY: ros2-robot ros2dds
+
+ros2-robot:
+	$(CARGO) build --release --locked --quiet --manifest-path tests/ros2_rs/Cargo.toml --target-dir $(ZENOH_TARGET)
+
+ros2dds: $(ROS2DDS)
+
+$(ROS2DDS):
+	@command -v cmake >/dev/null && dpkg -s libclang-dev >/dev/null 2>&1 || (test $$(id -u) = 0 && apt-get update -q && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -q cmake libclang-dev) || true
+	$(CARGO) fetch --locked --manifest-path tests/ros2dds_rs/Cargo.toml
+	$(CARGO) build --release --locked --quiet --target-dir $(ZENOH_TARGET) --manifest-path \
+		"$$($(CARGO) metadata --locked --format-version 1 --manifest-path tests/ros2dds_rs/Cargo.toml | \
+		$(PYTHON) -c 'import json,sys; print(next(p["manifest_path"] for p in json.load(sys.stdin)["packages"] if p["name"] == "zenoh-plugin-ros2dds"))')"

@@ -107,7 +107,8 @@ def test_the_gateway_drives_through_the_drive_model_and_stops_on_exit(bus, stamp
         n = len(side.twists)
         pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=2, u=0.1, omega=0.0)))
         wait_for(lambda: any(t[0] > 0 for t in side.twists[n:]), 3.0, "driving again")
-    assert side.twists[-1][:2] == (0.0, 0.0), "the last twist of a stopped gateway is zero"
+    # the last twist of a stopped gateway is zero (samples of one publisher arrive in order)
+    wait_for(lambda: side.twists[-1][:2] == (0.0, 0.0), 3.0, lambda: f"the last twist zero (it is {side.twists[-1][:2]})")
     assert final["deadman_stops"] >= 1 and final["arrival_commands"] >= 1 and final["stops"] >= 2
 
 

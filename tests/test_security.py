@@ -17,12 +17,10 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
@@ -36,6 +34,7 @@ from services.config.runtime import free_tcp_port
 from services.config.scenario import PROFILES, encode_scenario
 from services.ops import acl as A
 from services.ops import certs as C
+from waiting import wait_port
 from tests.waiting import wait_until_matched
 from tests.zenohd import zenohd_or_skip
 
@@ -54,19 +53,6 @@ SWARM_ROUTER_WITH_ACL_LOG = [
     f"import sys, zenoh; zenoh.init_log_from_env_or({ACL_LOG!r}); from services.cli import main; sys.exit(main())",
 ]  # fmt: skip
 NO_SUBJECT = "did not match any configured ACL subject"  # the router's line for a session its ACL knows nothing of
-
-
-def wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"the router exited ({proc.returncode}) before listening:\n{proc.output()}")  # type: ignore[attr-defined]
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    pytest.fail(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
 
 
 class Secure:

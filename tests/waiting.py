@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import queue
+import socket
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -74,3 +76,17 @@ def wait_for_step(endpoint: str, swarm: str, step: int, timeout: float) -> int:
             if tick is not None and tick.step >= step:
                 assert not tick.stop, f"the run ended (stop tick at step {tick.step}) before step {step} was watched"
                 return tick.step
+
+
+def wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
+    """Until something listens on 127.0.0.1:``port``; fails the test when ``proc`` (the server) exits first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"the process exited ({proc.returncode}) before listening:\n{proc.output()}")  # type: ignore[attr-defined]
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    pytest.fail(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")

@@ -9,7 +9,8 @@
 //!       It stops publishing odometry after --odom-for seconds (a robot whose driver hangs). Every command it
 //!       receives is one JSON line on stdout ({"event":"cmd_vel",...}): what the robot itself got.
 //!   swarm-ros2-robot graph  --connect E --node NAME [--timeout S]
-//!       waits until the ROS 2 graph (liveliness tokens) has a node NAME, prints the nodes and topics as JSON.
+//!       waits until the ROS 2 graph (liveliness tokens) has a node NAME, prints the nodes, the topics and that
+//!       node's own publishers and subscriptions (name, DDS type) as JSON.
 //!   swarm-ros2-robot listen --connect E --topic T [--count N] [--timeout S]
 //!       subscribes PoseStamped on T and prints each as a JSON line (x, y, yaw, frame_id, stamp).
 //!
@@ -22,11 +23,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use hiroz::context::{ZContext, ZContextBuilder};
+use hiroz::entity::EndpointKind;
 use hiroz::Builder;
 use hiroz_msgs::geometry_msgs::{PoseStamped, Twist, TwistStamped};
 use hiroz_msgs::nav_msgs::Odometry;
 
-type Res<T> = Result<T, Box<dyn std::error::Error>>;
+type Res<T> = Result<T, Box<dyn std::error::Error + Send + Sync>>;
 
 fn args() -> (String, HashMap<String, String>) {
     let mut it = std::env::args().skip(1);
@@ -227,7 +229,17 @@ fn graph(o: HashMap<String, String>) -> Res<()> {
             std::thread::sleep(Duration::from_millis(300));
             let nodes = g.get_node_names();
             let topics = g.get_topic_names_and_types();
-            out(format!("{{\"found\":{found},\"nodes\":{},\"topics\":{}}}", json_pairs(&nodes), json_pairs(&topics)));
+            let ns = nodes.iter().find(|(n, _)| *n == want).map(|(_, ns)| ns.clone()).unwrap_or_default();
+            let key = (ns.clone(), want.clone());
+            let pubs = g.get_names_and_types_by_node(key.clone(), EndpointKind::Publisher);
+            let subs = g.get_names_and_types_by_node(key, EndpointKind::Subscription);
+            out(format!(
+                "{{\"found\":{found},\"nodes\":{},\"topics\":{},\"publishers\":{},\"subscriptions\":{}}}",
+                json_pairs(&nodes),
+                json_pairs(&topics),
+                json_pairs(&pubs),
+                json_pairs(&subs)
+            ));
             std::process::exit(if found { 0 } else { 1 });
         }
         std::thread::sleep(Duration::from_millis(50));

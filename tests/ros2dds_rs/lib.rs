@@ -1,0 +1,1 @@
+// nothing: this crate only names the plugin's version for cargo fetch

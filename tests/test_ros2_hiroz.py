@@ -1,0 +1,146 @@
+"""The ROS 2 gateway, tracker and view against hiroz (a ROS 2 implementation on Zenoh we did not write, rmw_zenoh's
+wire format), through zenohd: the robot is tests/ros2_rs, and what it received is what it printed itself."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import msgspec
+import pytest
+import zenoh
+
+from schemas.codec import CODECS
+from schemas.messages import Odometry, Pose, Twist
+from services.config.runtime import free_tcp_port
+from services.config.zenoh_config import ZenohOptions, make_config
+from ros2_fakes import events, ros2_robot_or_skip
+from waiting import wait_for, wait_port
+from zenohd import zenohd_or_skip
+
+SWARM = [sys.executable, "-m", "services.cli"]
+MAX_WHEEL = 0.3  # [m/s] the hiroz robot's own wheel limit
+AXLE = 0.0888
+
+
+@pytest.fixture
+def lab(procs):  # type: ignore[no-untyped-def]
+    """zenohd on a free port, the hiroz robot r0 at (1.0, 0.5, 0.2) publishing its odometry and a mocap pose, and a
+    client session of ours: (endpoint, robot process, session)."""
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    wait_port(port, procs.start([str(zenohd_or_skip()), "--no-multicast-scouting", "-l", endpoint]))
+    robot = procs.start([str(ros2_robot_or_skip()), "robot", "--connect", endpoint, "--namespace", "/r0", "--pose-topic", "/vrpn_mocap/r0/pose",
+                         "--max-wheel", str(MAX_WHEEL), "--axle", str(AXLE), "--x", "1.0", "--y", "0.5", "--theta", "0.2"], stdin=subprocess.PIPE)  # fmt: skip
+    robot.wait_for_line('"event":"ready"', timeout=30)
+    with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as session:
+        yield endpoint, robot, session
+
+
+def swarm(procs, endpoint: str, *args: str):  # type: ignore[no-untyped-def]
+    return procs.start([*SWARM, "ros2", *args, "--mode", "client", "--connect", endpoint, "--status-every", "1"])
+
+
+def test_a_hiroz_robot_is_driven_tracked_and_stopped(procs, lab) -> None:  # type: ignore[no-untyped-def]
+    endpoint, robot, session = lab
+    gw = swarm(procs, endpoint, "robot", "--robot", "r0", "--cmd-timeout", "0.5")
+    tracker = swarm(procs, endpoint, "tracker", "--robots", "r0", "--lost-after", "0.5")
+    gw.wait_for_line("ros2 robot r0"), tracker.wait_for_line("ros2 tracker")
+    odoms: list[Odometry] = []
+    poses: list[Pose] = []
+    od, pd = msgspec.msgpack.Decoder(Odometry), msgspec.msgpack.Decoder(Pose)
+    session.declare_subscriber("swarm/demo/r0/odom", lambda s: odoms.append(od.decode(s.payload.to_bytes())))
+    session.declare_subscriber("swarm/demo/r0/pose", lambda s: poses.append(pd.decode(s.payload.to_bytes())))
+    wait_for(lambda: odoms and poses, 15.0, "the robot's odometry and its mocap pose through the gateway and tracker")
+    p0 = poses[-1]
+    assert math.isclose(p0.x, 1.0, abs_tol=1e-9) and math.isclose(p0.y, 0.5, abs_tol=1e-9) and p0.source == "tracker"
+    assert math.isclose(p0.theta, 0.2, abs_tol=1e-9)
+    wait_for(lambda: events(robot, "cmd_vel"), 5.0, "the gateway's first (zero) twist at the robot")
+    assert (events(robot, "cmd_vel")[0]["u"], events(robot, "cmd_vel")[0]["omega"]) == (0.0, 0.0)
+
+    pub = session.declare_publisher("swarm/demo/r0/cmd_vel")
+    t_end = time.monotonic() + 1.5
+    seq = 0
+    while time.monotonic() < t_end:  # an agent's 20 Hz of twists: the input being driven
+        pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=seq, u=0.1, omega=0.4)))
+        seq += 1
+        time.sleep(0.05)
+    t_last = time.monotonic()
+    got = events(robot, "cmd_vel")
+    driven = [e for e in got if e["u"] > 0]
+    assert driven and math.isclose(driven[-1]["u"], 0.1, rel_tol=1e-9) and math.isclose(driven[-1]["omega"], 0.4, rel_tol=1e-9), got[-5:]
+    # the ramp: no command jumps by more than max_accel (1 m/s^2) x the 50 ms period per wheel
+    us = [e["u"] for e in got]
+    assert max(b - a for a, b in zip(us, us[1:])) <= 1.0 * 0.05 + 1e-9
+    # its odometry (u measured by the robot) and the tracked pose moved as driven: ~0.1 m/s along its heading
+    wait_for(lambda: any(o.u > 0.09 for o in odoms), 5.0, "the measured speed in our odom")
+    p1 = poses[-1]
+    moved = math.hypot(p1.x - p0.x, p1.y - p0.y)
+    assert 0.08 < moved < 0.2, (p0, p1)
+    assert math.isclose(math.atan2(p1.y - p0.y, p1.x - p0.x), 0.2 + 0.4 * 1.5 / 2, abs_tol=0.15)
+    # deadman: no twist for cmd_timeout -> the robot itself receives zero
+    wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] == 0.0, 3.0, "the deadman's zero twist at the robot")
+    zero_at = next(e["t"] for e in events(robot, "cmd_vel") if e["u"] == 0.0 and e["t"] > time.time() - 2.0)
+    print(f"deadman: zero twist at the robot {zero_at - (time.time() - (time.monotonic() - t_last)):.3f} s after the last twist")
+    # the gateway ends on SIGTERM: its last twist, at the robot, is zero; its counters say what it did
+    pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=seq, u=0.05, omega=0.0)))
+    wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] > 0, 3.0, "driving again")
+    gw.send_signal(signal.SIGTERM)
+    assert gw.wait(10) == 0, gw.output()
+    wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] == 0.0, 3.0, "the exit's zero twist at the robot")
+    final = gw.wait_for_line("ros2 robot counters")
+    assert "deadman_stops 1" in final or "deadman_stops 2" in final, final
+    # the robot's body falls silent: the tracker counts it lost once
+    robot.stdin.close()
+    robot.wait(10)
+    tracker.wait_for_line("not heard for", stream="stderr", timeout=10)
+
+
+def test_hiroz_sees_our_nodes_and_decodes_our_poses(procs, lab) -> None:  # type: ignore[no-untyped-def]
+    endpoint, robot, session = lab
+    swarm(procs, endpoint, "robot", "--robot", "r0", "--twist", "plain")
+    view = swarm(procs, endpoint, "view")
+    view.wait_for_line("ros2 view")
+    g = procs.start([str(ros2_robot_or_skip()), "graph", "--connect", endpoint, "--node", "swarm_gateway_r0", "--timeout", "15"])
+    assert g.wait(30) == 0, g.output()
+    graph = json.loads(g.wait_for_line('"found"'))
+    assert ["swarm_gateway_r0", "/r0"] in graph["nodes"], graph
+    # the gateway's own tokens (the robot has these topics too: asked of our node alone), type names as DDS writes them
+    assert graph["publishers"] == [["/r0/cmd_vel", "geometry_msgs::msg::dds_::Twist_"]], graph
+    assert graph["subscriptions"] == [["/r0/odom", "nav_msgs::msg::dds_::Odometry_"]], graph
+    # our view republishes the robot's pose (from a tracker: here the one we publish) as PoseStamped; hiroz decodes it
+    listener = procs.start([str(ros2_robot_or_skip()), "listen", "--connect", endpoint, "--topic", "/swarm/demo/r0/pose", "--count", "3", "--timeout", "15"])
+    listener.wait_for_line('"event":"ready"', timeout=15)
+    pub = session.declare_publisher("swarm/demo/r0/pose")
+    seq = 0
+    while listener.poll() is None and seq < 300:
+        pub.put(CODECS["pose"].encode(Pose(robot="r0", t=1700000000.0 + seq, seq=seq, x=0.25, y=-0.75, theta=-2.5, source="tracker")))
+        seq += 1
+        time.sleep(0.05)
+    assert listener.wait(5) == 0, listener.output()
+    got = events(listener, "pose")
+    assert len(got) == 3 and all((e["x"], e["y"], e["frame_id"]) == (0.25, -0.75, "arena") for e in got), got
+    assert all(math.isclose(e["yaw"], -2.5, abs_tol=1e-9) and e["stamp"] >= 1700000000.0 for e in got), got
+
+
+def test_a_killed_gateway_leaves_the_robot_driving_until_stop_robot(procs, lab) -> None:  # type: ignore[no-untyped-def]
+    from services.config.settings import convert
+    from services.real.gateways.ros2 import Ros2GatewaySettings, stop_robot
+
+    endpoint, robot, session = lab
+    gw = swarm(procs, endpoint, "robot", "--robot", "r0")
+    gw.wait_for_line("ros2 robot r0")
+    pub = session.declare_publisher("swarm/demo/r0/cmd_vel")
+    wait_for(lambda: (pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=0, u=0.08, omega=0.0))),
+                      [e for e in events(robot, "cmd_vel") if e["u"] > 0.079])[1], 10.0, "the robot driven")  # fmt: skip
+    gw.send_signal(signal.SIGKILL)
+    gw.wait(5)
+    n = len(events(robot, "cmd_vel"))
+    time.sleep(0.5)
+    assert len(events(robot, "cmd_vel")) == n and events(robot, "cmd_vel")[-1]["u"] > 0  # nothing stopped it: its last command stands
+    stop_robot(session, convert({"robot": "r0"}, Ros2GatewaySettings))
+    wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] == 0.0, 5.0, "the last resort's zero twist at the robot")
