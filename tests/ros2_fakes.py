@@ -41,3 +41,26 @@ def events(p, kind: str) -> list[dict]:  # type: ignore[no-untyped-def]  (p: con
             if e.get("event") == kind:
                 out.append(e)
     return out
+
+
+def start_bridge(procs, tmp_path: Path, monkeypatch) -> tuple[str, int]:  # type: ignore[no-untyped-def]
+    """zenohd on a free loopback port loading zenoh-plugin-ros2dds on a DDS domain of its own, DDS discovery by
+    unicast on loopback for this process and its children (CYCLONEDDS_URI): (endpoint, domain)."""
+    import random
+
+    from dds_robot import loopback_config
+    from services.config.runtime import free_tcp_port
+    from waiting import wait_port
+    from zenohd import zenohd_or_skip
+
+    monkeypatch.setenv("CYCLONEDDS_URI", loopback_config(tmp_path))
+    monkeypatch.setenv("ROS_DISTRO", "jazzy")  # the bridge's graph format (16-byte GIDs from Iron on)
+    port = free_tcp_port()
+    domain = random.Random(port).randint(1, 200)  # two tests at once (xdist) do not share a domain
+    endpoint = f"tcp/127.0.0.1:{port}"
+    plugin = ros2dds_or_skip()
+    router = procs.start([str(zenohd_or_skip()), "--no-multicast-scouting", "-l", endpoint, "--plugin-search-dir", str(plugin.parent),
+                          "-P", "ros2dds", "--cfg", f"plugins/ros2dds/domain:{domain}"], env={**os.environ, "RUST_LOG": "info"})  # fmt: skip
+    wait_port(port, router)
+    router.wait_for_line("Successfully started plugin ros2dds", timeout=20)
+    return endpoint, domain

@@ -53,6 +53,22 @@ def test_instants_inside_a_gap_are_left_out_not_interpolated() -> None:
     np.testing.assert_allclose(poses[:, 1, 0], times, atol=1e-9)
 
 
+def test_robots_of_different_rates_meet_at_the_slower_ones_instants() -> None:
+    # three tracked at 30 Hz, two simulated at 15.6 Hz: the simulated robots' own spacing is no gap
+    cam = np.arange(0.0, 3.0, 1 / 30)
+    sim = np.arange(0.01, 3.0, 0.064)
+    per = {**{f"t{i}": rows(cam, cam + i) for i in range(3)}, **{f"s{i}": rows(sim, -sim - i) for i in range(2)}}
+    times, poses, dropped, step = align_poses(per)
+    assert step == pytest.approx(0.064) and dropped == 0 and len(times) >= 40
+    np.testing.assert_allclose(poses[:, 0, 0], times, atol=1e-12)
+    np.testing.assert_allclose(poses[:, 4, 0], -times - 1, atol=1e-12)
+    # a 30 Hz robot hidden for 0.2 s (6 frames) is a gap, judged by its own rate
+    hidden = (cam > 1.0) & (cam < 1.2)
+    per["t1"] = rows(cam[~hidden], cam[~hidden] + 1)
+    times, poses, dropped, _ = align_poses(per)
+    assert dropped >= 2 and not np.any((times > 1.04) & (times < 1.16)), times
+
+
 def test_robots_never_seen_together_are_refused() -> None:
     with pytest.raises(ValueError, match="do not overlap"):
         align_poses({"a": rows(np.array([0.0, 0.1]), np.zeros(2)), "b": rows(np.array([0.5, 0.6]), np.zeros(2))})

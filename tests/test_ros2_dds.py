@@ -5,8 +5,6 @@ on the far side of the bridge but the test robot's few lines of physics)."""
 from __future__ import annotations
 
 import math
-import os
-import random
 import signal
 import sys
 import time
@@ -17,31 +15,17 @@ import zenoh
 
 from schemas.codec import CODECS
 from schemas.messages import Odometry, Pose, Twist
-from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
-from ros2_fakes import ros2dds_or_skip
-from waiting import wait_for, wait_port
-from zenohd import zenohd_or_skip
+from ros2_fakes import start_bridge
+from waiting import wait_for
 
 SWARM = [sys.executable, "-m", "services.cli"]
 
 
 @pytest.fixture
 def bridge(procs, tmp_path, monkeypatch):  # type: ignore[no-untyped-def]
-    """zenohd with the ros2dds plugin on a free port and a DDS domain of this test's own (discovery by unicast on
-    loopback), and a client session of ours: (endpoint, domain, session)."""
-    from dds_robot import loopback_config
-
-    monkeypatch.setenv("CYCLONEDDS_URI", loopback_config(tmp_path))
-    monkeypatch.setenv("ROS_DISTRO", "jazzy")  # the bridge's graph format (16-byte GIDs from Iron on)
-    port = free_tcp_port()
-    domain = random.Random(port).randint(1, 200)  # two tests at once (xdist) do not share a domain
-    endpoint = f"tcp/127.0.0.1:{port}"
-    plugin = ros2dds_or_skip()
-    router = procs.start([str(zenohd_or_skip()), "--no-multicast-scouting", "-l", endpoint, "--plugin-search-dir", str(plugin.parent),
-                          "-P", "ros2dds", "--cfg", f"plugins/ros2dds/domain:{domain}"], env={**os.environ, "RUST_LOG": "info"})  # fmt: skip
-    wait_port(port, router)
-    router.wait_for_line("Successfully started plugin ros2dds", timeout=20)
+    """zenohd with the ros2dds plugin (:func:`ros2_fakes.start_bridge`) and a client session of ours: (endpoint, domain, session)."""
+    endpoint, domain = start_bridge(procs, tmp_path, monkeypatch)
     with zenoh.open(make_config(ZenohOptions(mode="client", connect=(endpoint,)))) as session:
         yield endpoint, domain, session
 

@@ -44,6 +44,7 @@ COMMANDS = (
     "fake_swistrack",
     "fake_khepera",
     "fake_lab",
+    "fake_ros2",
     "experiment",
     "sweep",
     "check_condition",

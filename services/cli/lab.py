@@ -11,18 +11,22 @@ from .common import add_log_level, check_view, filter_kernel, nonneg_int, positi
 NAME = "lab"
 HELP = "run a real or mixed swarm from a lab file (tracker, gateways, simulator, sensing, agents); --fake for a dry run"
 DESCRIPTION = (
-    "Start, on an embedded Zenoh router (or --connect), the tracker, one gateway per real robot, the simulator for the "
+    "Start, on an embedded Zenoh router (or --connect), the tracker (SwisTrack, or ROS 2 motion capture), one gateway "
+    "per real robot (a Khepera III's, or swarm ros2 robot for a ROS 2 one), the simulator for the "
     "simulated ones (real time, sensing off), swarm sense and one agent per robot, all from LAB.toml; show the RMSE "
     "from the poses; stop everything cleanly at the lab's duration or on Ctrl-C. --fake first starts a fake lab "
-    "(fake Khepera IIIs at the real robots' endpoints seen by a fake SwisTrack): a complete dry run on one machine. "
+    "(fake Khepera IIIs at the real robots' endpoints seen by a fake SwisTrack; fake ROS 2 bases with mocap bodies "
+    "for the ROS 2 robots): a complete dry run on one machine. "
     "Each process logs into OUT/logs/. Exit status: 0 for a complete run; 1 when a process exited during the run or a "
-    "robot was never seen; 2 when it cannot start; 130 when interrupted. Example: deploy/labs/mixed-2real-2sim.toml."
+    "robot was never seen; 2 when it cannot start; 130 when interrupted. Examples: deploy/labs/mixed-2real-2sim.toml, "
+    "deploy/labs/ros2-mixed.toml (ROS 2 robots over rmw_zenoh and DDS, motion capture)."
 )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("lab", metavar="LAB.toml", help="the lab file: robots (real: khepera endpoint, tracker id; sim: pose), tracker, sensing, noise")
-    p.add_argument("--fake", action="store_true", help="dry run: start a fake lab at the lab file's SwisTrack and Khepera endpoints first")
+    p.add_argument("--fake", action="store_true",
+                   help="dry run: start a fake lab at the lab file's SwisTrack and Khepera endpoints first, and fake ROS 2 robots for its ros2 robots")  # fmt: skip
     p.add_argument("--duration", type=positive_float, help="seconds from when every robot is seen (default: the lab file's; none: until Ctrl-C)")
     p.add_argument("--record", metavar="OUT.mcap", help="record every key of the run into an MCAP file")
     p.add_argument("--out", default="out/lab", metavar="DIR", help="output folder: rmse.csv, plots, lab.toml, logs/ (default out/lab)")
@@ -73,11 +77,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # LabError and PathError included
         raise CLIError(str(exc)) from None
     check_view(args.view)
-    real, sim = len(lab.real()), len(lab.simulated())
+    from services.config.lab import SwisTrackSection
+
+    real, ros2, sim = len(lab.real()), len(lab.ros2_robots()), len(lab.simulated())
+    t = lab.tracker
+    tracker = f"SwisTrack {t.swistrack}" if isinstance(t, SwisTrackSection) else f"ROS 2 motion capture over {t.transport}"
     print(
-        f"swarm lab {lab.name}: {real} real + {sim} simulated robots ({lab.controller}{kernel}), "
+        f"swarm lab {lab.name}: {real} real" + (f" + {ros2} ROS 2" if ros2 else "") + f" + {sim} simulated robots ({lab.controller}{kernel}), "
         + (f"{lab.duration:g} s" if lab.duration else "until Ctrl-C")
-        + f", swarm {lab.swarm}" + (", fake lab (dry run)" if args.fake else f", SwisTrack {lab.tracker.swistrack}")
+        + f", swarm {lab.swarm}" + (", fake lab (dry run)" if args.fake else f", {tracker}")
         + (f", joining {args.connect[0]}" if args.connect else ", embedded router"),
         flush=True,
     )

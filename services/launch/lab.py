@@ -37,10 +37,11 @@ from agents.core.world import CONVERGED_RMSE, pairwise_rmse, time_below
 from agents.settings import AgentSettings
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
-from services.config.lab import Lab, LabError, RobotEntry, encode_lab, parse_endpoint
+from services.config.lab import Lab, LabError, RobotEntry, SwisTrackSection, encode_lab, parse_endpoint
 from services.config.scenario import encode_scenario
 from services.config.settings import default, to_toml
 from services.launch.context import ChildProcesses, RunContext, check_run, cli, manifest
+from services.real.trackers.swistrack import TrackerSettings
 
 log = logging.getLogger("swarm.lab")
 READY_TIMEOUT = 30.0  # [s] for the fake lab to listen
@@ -111,11 +112,17 @@ def check_settings(s: LabSettings) -> None:
     """What can be refused before anything starts (LabError / PathError / ValueError, one line each)."""
     check_run(s.out, s.force, s.connect, s.listen, s.record)
     if s.fake:
-        fake_ports(s.lab)
+        if s.lab.real():
+            if not isinstance(s.lab.tracker, SwisTrackSection):
+                raise LabError("swarm lab --fake sees fake Khepera IIIs with a fake SwisTrack: a lab with real robots and a ROS 2 tracker cannot be faked")
+            fake_ports(s.lab)
+        if s.lab.ros2_robots():
+            s.lab.fake_ros2_settings()
 
 
 def fake_ports(lab: Lab) -> tuple[str, int, int]:
     """(host, SwisTrack port, first Khepera port) of the fake lab at the lab file's endpoints (LabError if it cannot)."""
+    assert isinstance(lab.tracker, SwisTrackSection)
     host, track_port = parse_endpoint(lab.tracker.swistrack, "tracker.swistrack")
     real = lab.real()
     if not real:
@@ -131,11 +138,20 @@ def fake_ports(lab: Lab) -> tuple[str, int, int]:
     return host, track_port, base
 
 
-def _stop_wheels(lab: Lab, robot: RobotEntry, rc: int, result: LabResult) -> None:
+def _stop_wheels(lab: Lab, robot: RobotEntry, rc: int, result: LabResult, session: zenoh.Session) -> None:
     """Robot ``robot``'s gateway ended with status ``rc`` outside an orderly stop: send its robot zero speeds from
-    here (:func:`services.real.gateways.khepera.stop_wheels`, through the drive model), and say which it was."""
+    here (:func:`services.real.gateways.khepera.stop_wheels`, through the drive model; a ROS 2 robot zero twists on
+    its cmd_vel, :func:`services.real.gateways.ros2.stop_robot`, from the lab's session), and say which it was."""
     from services.real.gateways.khepera import stop_wheels
 
+    if robot.kind == "ros2":
+        from services.real.gateways.ros2 import stop_robot
+
+        r2 = lab.ros2_gateway_settings(robot)
+        stop_robot(session, r2)  # a publish has no acknowledgement to wait for: sent is all that can be said
+        result.wheels_zeroed.append(robot.name)
+        log.warning("%s: its gateway ended with status %d; swarm lab sent zero twists on %s itself", robot.name, rc, r2.topics()[0])
+        return
     s = lab.gateway_settings(robot)
     t0 = time.monotonic()
     if stop_wheels(s):
@@ -158,12 +174,20 @@ def commands(s: LabSettings, run: RunContext, agents_file: Path, sim_file: Path 
     if s.fake and real:
         fake = run.file("fake-lab.toml", to_toml(lab.fake_settings(*fake_ports(lab))))
         groups.append(("fake lab", {"fake-lab": cli("fake-lab", "--settings", str(fake), "--log-level", level)}))
+    if s.fake and lab.ros2_robots():
+        fake = run.file("fake-ros2.toml", to_toml(lab.fake_ros2_settings()))
+        groups.append(("fake ROS 2 robots", {"fake-ros2": cli("fake-ros2", "--settings", str(fake), *bus)}))
     services: dict[str, list[str]] = {}
-    if real:
-        services["tracker"] = cli("tracker", "--settings", str(run.file("tracker.toml", to_toml(lab.tracker_settings()))), *bus)
+    if lab.tracked():
+        tracker = lab.tracker_settings()
+        command = ("tracker",) if isinstance(tracker, TrackerSettings) else ("ros2", "tracker")
+        services["tracker"] = cli(*command, "--settings", str(run.file("tracker.toml", to_toml(tracker))), *bus)
         for r in real:
             gw = to_toml(lab.gateway_settings(r))
             services[f"gateway-{r.name}"] = cli("gateway", "--settings", str(run.file(f"gateway-{r.name}.toml", gw)), *bus)
+        for r in lab.ros2_robots():
+            gw = to_toml(lab.ros2_gateway_settings(r))
+            services[f"gateway-{r.name}"] = cli("ros2", "robot", "--settings", str(run.file(f"gateway-{r.name}.toml", gw)), *bus)
     sense = run.file("sense.toml", to_toml(lab.sensing.options()))
     services["sense"] = cli("sense", "--scenario", str(agents_file), "--settings", str(sense), "--swarm", lab.swarm, *bus)
     groups.append(("service", services))
@@ -279,7 +303,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                 host, port, _ = fake_ports(lab)
                 _wait_listening(host, port, READY_TIMEOUT, group)
         groups = run.groups
-        gateways = {f"gateway-{r.name}": r for r in lab.real()}
+        gateways = {f"gateway-{r.name}": r for r in lab.tracked()}
         log.info("lab %s: %d processes started on %s", lab.name, sum(len(g.procs) for g in groups), run.endpoint)
         started = time.monotonic()
         t0: float | None = None
@@ -296,7 +320,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                         log.warning("%s %s exited during the run with status %d: restarting it in %.0f s (restart %d of %d); see %s",
                                     g.what, name, rc, RESTART_AFTER, len(result.restarts[name]), s.restart, logs / f"{name}.log")  # fmt: skip
                         if name in gateways:
-                            _stop_wheels(lab, gateways[name], rc, result)
+                            _stop_wheels(lab, gateways[name], rc, result, run.session)
                         pending[name] = (g, now + RESTART_AFTER)
                         continue
                     label = f"{name} (status {rc})"
@@ -304,7 +328,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
                         result.failed.append(label)
                         log.warning("%s %s exited during the run with status %d: see %s", g.what, name, rc, logs / f"{name}.log")
                         if name in gateways:  # it may not have run its exit (SIGKILL, a crash): its robot drives on
-                            _stop_wheels(lab, gateways[name], rc, result)
+                            _stop_wheels(lab, gateways[name], rc, result, run.session)
             if result.failed:
                 break
             for name, (g, at) in list(pending.items()):
@@ -332,7 +356,7 @@ def run_lab(s: LabSettings, stop: threading.Event, progress: Callable[[float, fl
             for name, rc in g.exited():
                 # a gateway that had to be killed, or died in the stopping, may not have sent its last zero
                 if name in gateways and rc != 0 and gateways[name].name not in result.wheels_zeroed + result.not_stopped:
-                    _stop_wheels(lab, gateways[name], rc, result)
+                    _stop_wheels(lab, gateways[name], rc, result, run.session)
         result.recording, result.recording_failed = run.finish_recording()
         result.rejected_poses = poses.rejections.total
         if t0 is not None:
@@ -353,7 +377,7 @@ def report(s: LabSettings, res: LabResult) -> str:
         rmse = res.rmse
         write_rmse_csv(out / "rmse.csv", res.times, {c: rmse[None]})
         plot_rmse(res.times, {c: rmse[None]}, out / "rmse.png", title=f"swarm lab {lab.name}: {c}")
-        plot_trajectories({c: res.poses}, out / "trajectories.png", lab.arena, title=f"{lab.name}: {len(lab.real())} real + {len(lab.simulated())} simulated")
+        plot_trajectories({c: res.poses}, out / "trajectories.png", lab.arena, title=f"{lab.name}: {len(lab.tracked())} real + {len(lab.simulated())} simulated")
         conv = time_below(rmse, res.times)
         lines.append(
             f"ran {res.ran:.1f} s ({kinds}); RMSE from the poses {rmse[0]:.3f} -> {rmse[-1]:.3f} m; below {CONVERGED_RMSE:g} m "

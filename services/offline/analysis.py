@@ -21,10 +21,12 @@ def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[
 
     per[robot]: (T_i, 4) rows of (t [s], x [m], y [m], theta [rad]), sorted by t; the robots in the dict's order.
     When every robot was recorded at the same instants (a simulated run) those instants are used as they are.
-    Otherwise (a tracker's or a mixed run's camera times) the poses are resampled on a grid of the median
-    frame period over the time all robots were seen: x and y linearly, theta along the shorter arc; an instant
-    that falls in a gap longer than ``max_gap`` (default 1.5 frame periods) of any robot is left out, not
-    interpolated across, and counted.
+    Otherwise (a tracker's or a mixed run's camera times) the poses are resampled on a grid of the slowest
+    robot's median frame period over the time all robots were seen: x and y linearly, theta along the shorter
+    arc; an instant that falls in a gap of a robot longer than ``max_gap`` (default 1.5 of that robot's own
+    median frame period) is left out, not interpolated across, and counted. Robots of different rates (a 30 Hz
+    camera's and a 15.6 Hz simulator's) are so compared at the coarser one's instants, each gap judged by its
+    own source's rate.
     """
     stamps = [frozenset(v[:, 0].tolist()) for v in per.values()]
     if all(st == stamps[0] for st in stamps):
@@ -33,13 +35,12 @@ def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[
         poses = np.stack([v[i, 1:] for v, i in zip(per.values(), idx)], axis=1)
         step = float(np.median(np.diff(times))) if times.size > 1 else 0.0
         return times, poses, 0, step
-    diffs = [np.diff(v[:, 0]) for v in per.values() if v.shape[0] > 1]
-    if not diffs:
+    if any(v.shape[0] < 2 for v in per.values()):
         raise ValueError("too few poses to align: each robot needs at least 2")
-    step = float(np.median([np.median(d) for d in diffs]))
-    if not step > 0:
+    periods = [float(np.median(np.diff(v[:, 0]))) for v in per.values()]
+    step = max(periods)
+    if not min(periods) > 0:
         raise ValueError("the poses' time stamps do not increase")
-    gap = 1.5 * step if max_gap is None else max_gap
     t0 = max(float(v[0, 0]) for v in per.values())
     t1 = min(float(v[-1, 0]) for v in per.values())
     if t1 < t0:
@@ -47,8 +48,8 @@ def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[
     grid = t0 + step * np.arange(int(np.floor((t1 - t0) / step + 1e-9)) + 1)
     keep = np.ones(grid.shape, bool)
     cols = []
-    for v in per.values():
-        p, ok = poses_at(v, grid, gap)
+    for v, period in zip(per.values(), periods):
+        p, ok = poses_at(v, grid, 1.5 * period if max_gap is None else max_gap)
         keep &= ok
         cols.append(p)
     poses = np.stack(cols, axis=1)

@@ -2,11 +2,12 @@
 //! and tracker in tests (so what they speak is checked against an rmw_zenoh implementation they did not write).
 //!
 //!   swarm-ros2-robot robot  --connect E --namespace /r0 [--twist plain|stamped] [--pose-topic T] [--rate HZ]
-//!                           [--max-wheel M/S] [--axle M] [--x M --y M --theta RAD] [--odom-for S] [--domain N]
+//!                           [--max-wheel M/S] [--axle M] [--x M --y M --theta RAD] [--odom-gap FROM,FOR] [--domain N]
 //!       subscribes <ns>/cmd_vel (Twist or TwistStamped), integrates a unicycle whose wheels are limited to
 //!       --max-wheel (both scaled, curvature kept), publishes <ns>/odom (nav_msgs/Odometry, in the odometry frame
 //!       that starts at its first pose) and, with --pose-topic, a motion-capture PoseStamped in the arena frame.
-//!       It stops publishing odometry after --odom-for seconds (a robot whose driver hangs). Every command it
+//!       Its odometry is silent from FROM s after its start for FOR s (--odom-gap: a driver that hangs and
+//!       comes back), one {"event":"odom_gap",...} line at each edge. Every command it
 //!       receives is one JSON line on stdout ({"event":"cmd_vel",...}): what the robot itself got.
 //!   swarm-ros2-robot graph  --connect E --node NAME [--timeout S]
 //!       waits until the ROS 2 graph (liveliness tokens) has a node NAME, prints the nodes, the topics and that
@@ -113,7 +114,17 @@ fn robot(o: HashMap<String, String>) -> Res<()> {
     let rate = num(&o, "rate", 50.0);
     let max_wheel = num(&o, "max-wheel", 0.3);
     let axle = num(&o, "axle", 0.0888);
-    let odom_for = num(&o, "odom-for", f64::INFINITY);
+    let (gap_from, gap_for) = match o.get("odom-gap") {
+        None => (f64::INFINITY, 0.0),
+        Some(v) => {
+            let p: Vec<f64> = v.split(',').map(|x| x.parse().unwrap_or_else(|_| fail(&format!("--odom-gap FROM,FOR: {v}")))).collect();
+            if p.len() != 2 {
+                fail(&format!("--odom-gap FROM,FOR: {v}"));
+            }
+            (p[0], p[1])
+        }
+    };
+    let mut in_gap = false;
     let (mut x, mut y, mut th) = (num(&o, "x", 0.0), num(&o, "y", 0.0), num(&o, "theta", 0.0));
     let (x0, y0, th0) = (x, y, th);
 
@@ -175,7 +186,13 @@ fn robot(o: HashMap<String, String>) -> Res<()> {
         th = (th + w * dt + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
         let t = now_s();
         let (sec, nanosec) = stamp(t);
-        if (t_now - start).as_secs_f64() < odom_for {
+        let since = (t_now - start).as_secs_f64();
+        let gap = since >= gap_from && since < gap_from + gap_for;
+        if gap != in_gap {
+            in_gap = gap;
+            out(format!("{{\"event\":\"odom_gap\",\"silent\":{gap},\"t\":{:.6}}}", now_s()));
+        }
+        if !gap {
             // the odometry frame starts at the first pose (a real base's dead reckoning)
             let (c, s) = (th0.cos(), th0.sin());
             let (dx, dy) = (x - x0, y - y0);
