@@ -44,6 +44,7 @@ nav:
   - Reproducing the paper: paper.md
   - Simulated swarms: swarms.md
   - Running a lab: lab.md
+  - ROS 2 robots and motion capture: ros2.md
   - Recording and analysis: recording.md
   - Deploying: deploy.md
   - Wire contract: wire.md

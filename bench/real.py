@@ -24,6 +24,15 @@ would not).
    period's wait is no longer part of the latency. Baseline, interleaved: a raw put of a payload of the
    twist's size from the bench session -> callback on the gateway's session.
 
+4. ROS 2 (``swarm ros2 robot`` and ``swarm ros2 tracker``), both transports: our ``cmd_vel`` put -> the ROS 2
+   ``geometry_msgs/Twist`` at the robot's subscriber (the CDR decoded), and a mocap ``PoseStamped`` put ->
+   our ``Pose`` at the bench's subscriber, p50/p99, one at a time. **rmw_zenoh**: the robot and the mocap
+   driver are plain Zenoh sessions on rmw_zenoh's exact keys (the bench session). **DDS**: the router is
+   zenohd loading zenoh-plugin-ros2dds (``make zenohd ros2dds``), the robot and the mocap driver a Cyclone
+   DDS participant in this process (``cyclonedds``, the test extra; its reader's data-available listener
+   stamps the arrival), so each sample crosses the bridge. Baseline, interleaved: a raw Zenoh put of the
+   same size between the same two sessions. Without zenohd, the plugin or cyclonedds the DDS rows say so.
+
     python bench/real.py [--quick]     (the full run's output: bench/results/real.txt)
 """
 
@@ -389,6 +398,166 @@ def gateway_latency(dev: zenoh.Session, bench: zenoh.Session, rate: float, twist
     return {"lat": np.array(lat), "hop": np.array(hop), "raw": np.array(raw), "lost": lost, "achieved": achieved, "size": size, "counters": counters}
 
 
+def ros2_latency(dev: zenoh.Session, bench: zenoh.Session, transport: str, n: int, dds: object | None = None) -> dict[str, np.ndarray]:
+    """4: (cmd_vel -> Twist at the robot, PoseStamped -> our Pose, raw put of each size) [s] over ``transport``;
+    ``dds``: the DDS side (:class:`DdsSide`) when the transport is ``dds``."""
+    from services.real.gateways.ros2 import Ros2Gateway, Ros2GatewaySettings
+    from services.real.protocols import ros2
+    from services.real.trackers.ros2 import Ros2Tracker, Ros2TrackerSettings
+
+    swarm = f"bench-ros2-{transport.replace('_', '')}"
+    gs = convert({"robot": "r0", "swarm": swarm, "transport": transport, "max_accel": 50.0, "rate": 20.0, "status_every": 86_400.0}, Ros2GatewaySettings)
+    ts = convert({"robots": ["r0"], "swarm": swarm, "transport": transport, "status_every": 86_400.0, "lost_after": 60.0}, Ros2TrackerSettings)
+    got: dict[str, tuple[float, float]] = {}
+    cond = threading.Condition()
+
+    def arrived(what: str, value: float) -> None:
+        with cond:
+            got[what] = (time.perf_counter(), value)
+            cond.notify_all()
+
+    def wait(what: str, want: float, timeout: float = 2.0) -> float | None:
+        end = time.monotonic() + timeout
+        with cond:
+            while not (what in got and abs(got[what][1] - want) < 1e-9):
+                left = end - time.monotonic()
+                if left <= 0 or not cond.wait(left):
+                    return None
+            return got[what][0]
+
+    out: dict[str, list[float]] = {"cmd": [], "pose": [], "raw_cmd": [], "raw_pose": []}
+    with ExitStack() as stack:
+        if dds is None:  # rmw_zenoh: the robot's subscriber and the mocap driver's publisher on rmw_zenoh's keys
+            stack.enter_context(bench.declare_subscriber(ros2.data_key("rmw_zenoh", 0, "/r0/cmd_vel", ros2.TWIST),
+                                                         lambda smp: arrived("cmd", ros2.decode_twist(smp.payload.to_bytes())[0])))  # fmt: skip
+            mocap = stack.enter_context(bench.declare_publisher(ros2.data_key("rmw_zenoh", 0, "/vrpn_mocap/r0/pose", ros2.POSE_STAMPED)))
+            put_pose: Callable[[float], None] = lambda x: mocap.put(ros2.encode_pose_stamped(x, 0.0, 0.0, time.time()))  # noqa: E731
+        else:
+            dds.on_twist = lambda u: arrived("cmd", u)  # type: ignore[attr-defined]
+            put_pose = dds.write_pose  # type: ignore[attr-defined]
+        stack.enter_context(bench.declare_subscriber(f"swarm/{swarm}/r0/pose", lambda smp: arrived("pose", CODECS["pose"].decode(
+            smp.payload.to_bytes(), "", _REJECT).x)))  # fmt: skip
+        stack.enter_context(dev.declare_subscriber("bench/raw/ros2", lambda smp: arrived("raw", float(len(smp.payload.to_bytes())))))
+        raw_pub = stack.enter_context(bench.declare_publisher("bench/raw/ros2", congestion_control=BLOCK))
+        cmd_pub = stack.enter_context(bench.declare_publisher(f"swarm/{swarm}/r0/cmd_vel", congestion_control=BLOCK))
+        stack.enter_context(running(Ros2Gateway(dev, gs).run))
+        stack.enter_context(running(Ros2Tracker(dev, ts).run))
+        deadline = time.monotonic() + 20.0
+        while wait("cmd", 0.0, 0.5) is None or wait("pose", -1.0, 0.05) is None:  # routes up: the gateway's zero, a pose through
+            put_pose(-1.0)
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"ROS 2 over {transport}: no route within 20 s")
+        cmd_size = len(ros2.encode_twist(0.0, 0.0))
+        pose_size = len(ros2.encode_pose_stamped(0.0, 0.0, 0.0, 0.0))
+        for i in range(n + 10):
+            u = 0.01 + 0.0001 * i
+            t = time.perf_counter()
+            cmd_pub.put(CODECS["cmd_vel"].encode(Twist(robot="r0", t=time.time(), seq=i, u=u, omega=0.0)))
+            t_cmd = wait("cmd", u)
+            t1 = time.perf_counter()
+            put_pose(u)
+            t_pose = wait("pose", u)
+            t2 = time.perf_counter()
+            raw_pub.put(bytes(cmd_size))
+            t_raw = wait("raw", float(cmd_size))
+            t3 = time.perf_counter()
+            raw_pub.put(bytes(pose_size + 1))  # one byte more: told apart from the previous raw sample
+            t_raw2 = wait("raw", float(pose_size + 1))
+            if i >= 10 and None not in (t_cmd, t_pose, t_raw, t_raw2):
+                out["cmd"].append(t_cmd - t)  # type: ignore[operator]
+                out["pose"].append(t_pose - t1)  # type: ignore[operator]
+                out["raw_cmd"].append(t_raw - t2)  # type: ignore[operator]
+                out["raw_pose"].append(t_raw2 - t3)  # type: ignore[operator]
+            time.sleep(random.uniform(0.0, 0.05))  # a random phase of the gateway's period (it sends on arrival)
+    return {k: np.array(v) for k, v in out.items()} | {"cmd_size": cmd_size, "pose_size": pose_size}  # type: ignore[return-value]
+
+
+class DdsSide:
+    """The DDS robot and mocap driver for 4: a Cyclone DDS participant with ROS 2's names and graph (tests/dds_robot.py)."""
+
+    def __init__(self, domain: int) -> None:
+        import sys
+        from pathlib import Path
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+        from cyclonedds.core import Listener
+
+        import dds_robot as d
+
+        self.d = d
+        self.on_twist: Callable[[float], None] = lambda u: None
+        self.robot = d.DdsRobot(domain, "r0")  # its topics and ros_discovery_info; its own loop is not started
+        self.robot.cmd.set_listener(Listener(on_data_available=self._take))
+
+    def _take(self, reader) -> None:  # type: ignore[no-untyped-def]
+        for t in reader.take(N=100):
+            self.on_twist(t.linear.x)
+
+    def write_pose(self, x: float) -> None:
+        d = self.d
+        now = time.time()
+        self.robot.mocap.write(d.PoseStamped(header=d.Header(stamp=d.Time(sec=int(now), nanosec=int(now % 1 * 1e9)), frame_id="world"),
+                                             pose=d.Pose(position=d.Point(x=x))))  # fmt: skip
+
+
+_REJECT = None  # set in main: the pose decoder's rejection tally
+
+
+@contextmanager
+def dds_bridge(tmp: str) -> Iterator[tuple[zenoh.Session, zenoh.Session, int] | str]:
+    """zenohd with zenoh-plugin-ros2dds on a free port and a DDS domain of its own, and two client sessions; or the
+    reason it cannot run here (a string)."""
+    import subprocess
+    from pathlib import Path
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "bayesian-rendezvous"
+    zenohd = Path(os.environ.get("SWARM_ZENOHD") or cache / "zenohd-1.10.2" / "bin" / "zenohd")
+    plugin = Path(os.environ.get("SWARM_ROS2DDS") or cache / "zenoh-target" / "release" / "libzenoh_plugin_ros2dds.so")
+    missing = [str(p) for p in (zenohd, plugin) if not p.is_file()]
+    try:
+        import cyclonedds  # noqa: F401
+    except ImportError:
+        missing.append("the cyclonedds package (pip install -e '.[test]')")
+    if missing:
+        yield "not run: no " + ", ".join(missing) + " (make zenohd ros2dds)"
+        return
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    from dds_robot import loopback_config
+
+    os.environ["CYCLONEDDS_URI"] = loopback_config(Path(tmp))
+    port = free_tcp_port()
+    domain = 1 + port % 200
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([str(zenohd), "--no-multicast-scouting", "-l", endpoint, "--plugin-search-dir", str(plugin.parent), "-P", "ros2dds",
+                               "--cfg", f"plugins/ros2dds/domain:{domain}"], env={**os.environ, "ROS_DISTRO": "jazzy"},
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or router.poll() is not None:
+                    raise RuntimeError("zenohd with the ros2dds plugin did not listen") from None
+                time.sleep(0.05)
+        with zenoh.open(_conf("client", connect=endpoint)) as dev, zenoh.open(_conf("client", connect=endpoint)) as bench:
+            yield dev, bench, domain
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
+def report_ros2(transport: str, r: dict, n: int) -> None:
+    for what, label, raw, size in (("cmd", "cmd_vel put -> Twist at the robot", "raw_cmd", "cmd_size"), ("pose", "PoseStamped put -> our Pose", "raw_pose", "pose_size")):
+        print(f"   {transport:9s} {label:33s}: {stats_ms(r[what])}; baseline raw zenoh {r[size]} B put: {stats_ms(r[raw])}; "
+              f"ratio p50 {p50(r[what]) / p50(r[raw]):.1f}x ({len(r[what])} of {n})")  # fmt: skip
+        figure(f"ROS 2 over {transport}: {label}, p50", p50(r[what]) * 1e3, "ms", baseline=p50(r[raw]) * 1e3, baseline_name="raw Zenoh put -> callback",
+               ratio=p50(r[what]) / p50(r[raw]), ratio_name="the raw put")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small counts (a smoke run)")
@@ -454,6 +623,22 @@ def main() -> None:
             )
             if c.get("missing_replies") or c.get("rejected_twists") or c.get("malformed_replies") or c.get("deadman_stops"):
                 print(f"       gateway counters: {c}")
+        # 4
+        global _REJECT
+        from schemas.codec import Rejections
+
+        _REJECT = Rejections()
+        n4 = 100 if q else 500
+        print(f"\n4. ROS 2: {n4} samples each, one at a time (the DDS rows through zenohd's zenoh-plugin-ros2dds and a Cyclone DDS participant):")
+        report_ros2("rmw_zenoh", ros2_latency(dev, bench, "rmw_zenoh", n4), n4)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp, dds_bridge(tmp) as dds_bus:
+        if isinstance(dds_bus, str):
+            print(f"   dds       {dds_bus}")
+        else:
+            ddev, dbench, domain = dds_bus
+            report_ros2("dds", ros2_latency(ddev, dbench, "dds", n4, DdsSide(domain)), n4)
     print("\nall services, sockets and sessions closed")
 
 
