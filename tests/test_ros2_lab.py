@@ -93,6 +93,7 @@ def test_a_mixed_swarm_of_hiroz_dds_and_simulated_robots_converges(procs, tmp_pa
     assert p.wait(180) == 0, p.output()
     text, out = p.output(), tmp_path / "out"
     assert "3 ROS 2 + 2 simulated robots" in text and "run complete" in text, text
+    print("\n".join(ln for ln in text.splitlines() if "RMSE" in ln or "run complete" in ln))
     rows = np.loadtxt(out / "rmse.csv", delimiter=",", skiprows=1, usecols=(0, 2))
     t, rmse = rows[:, 0], rows[:, 1]
     assert rmse[0] > 1.0 and t[-1] > 35.0 and rmse[-1] < 0.3, f"RMSE {rmse[0]:.2f} -> {rmse[-1]:.2f}\n{text}"

@@ -13,12 +13,11 @@ import logging
 import threading
 from contextlib import ExitStack
 
-import msgspec
 import zenoh
 
 from schemas.codec import CODECS, Rejections
 from schemas.keys import Keys
-from services.config.settings import Name, Seconds
+from services.config.settings import Name, Seconds, Settings
 from services.real.gateways.ros2 import Domain
 from services.real.links.ros2 import RosNode, RosPublisher
 from services.real.protocols.ros2 import POSE_STAMPED, Transport, check_topic, encode_pose_stamped
@@ -26,7 +25,7 @@ from services.real.protocols.ros2 import POSE_STAMPED, Transport, check_topic, e
 log = logging.getLogger("swarm.ros2")
 
 
-class Ros2ViewSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+class Ros2ViewSettings(Settings, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """``swarm ros2 view``'s settings: the swarm, the topics' prefix ("" -> ``/swarm/<swarm>``), transport, domain."""
 
     swarm: Name = "demo"

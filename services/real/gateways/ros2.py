@@ -33,13 +33,12 @@ from schemas.keys import Keys
 from services.config.settings import Name, Seconds
 from services.real.drive import DriveModel, DriveSettings
 from services.real.links.ros2 import RosNode, RosPublisher
-from services.real.protocols.ros2 import ODOMETRY, TRANSPORTS, TWIST, TWIST_STAMPED, CdrError, Transport, decode_odometry, encode_twist, qualify
+from services.real.protocols.ros2 import ODOMETRY, TWIST, TWIST_STAMPED, CdrError, Transport, decode_odometry, encode_twist, qualify
 
 log = logging.getLogger("swarm.ros2")
 COUNTERS = ("periods", "late_periods", "twist_commands", "arrival_commands", "odometry", "malformed_odometry")
 WAKE_SLICE = 0.05  # [s] the longest the drive loop waits for a twist before it looks at its stop event
 Domain = Annotated[int, msgspec.Meta(ge=0, le=232, description="ROS_DOMAIN_ID")]
-assert TRANSPORTS == ("rmw_zenoh", "dds")
 
 
 class Ros2RobotOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_fields=True):
