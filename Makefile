@@ -143,10 +143,14 @@ ros2-robot:
 
 ros2dds: $(ROS2DDS)
 
+# Without cmake or libclang (not root, no apt) the plugin is not built and its tests skip saying why, as the
+# browser test does without chromium; under CI=true they fail instead.
 $(ROS2DDS):
 	@command -v cmake >/dev/null && dpkg -s libclang-dev >/dev/null 2>&1 || (test $$(id -u) = 0 && apt-get update -q && \
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -q cmake libclang-dev) || true
-	$(CARGO) fetch --locked --manifest-path tests/ros2dds_rs/Cargo.toml
+	@if ! command -v cmake >/dev/null || ! dpkg -s libclang-dev >/dev/null 2>&1; then \
+		echo "make ros2dds: needs cmake and libclang-dev (apt-get install cmake libclang-dev): zenoh-plugin-ros2dds not built, its tests skip"; exit 0; fi; \
+	$(CARGO) fetch --locked --manifest-path tests/ros2dds_rs/Cargo.toml && \
 	$(CARGO) build --release --locked --quiet --target-dir $(ZENOH_TARGET) --manifest-path \
 		"$$($(CARGO) metadata --locked --format-version 1 --manifest-path tests/ros2dds_rs/Cargo.toml | \
 		$(PYTHON) -c 'import json,sys; print(next(p["manifest_path"] for p in json.load(sys.stdin)["packages"] if p["name"] == "zenoh-plugin-ros2dds"))')"

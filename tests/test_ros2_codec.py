@@ -85,6 +85,19 @@ def test_a_non_finite_number_is_refused() -> None:
         ros2.decode_odometry(ros2.encode_odometry(1.0, 0.0, 0.0, 0.0, math.inf, 0.0))
 
 
+def test_huge_and_opposite_infinities_and_huge_quaternions_are_cdr_errors() -> None:
+    # each of these raised OverflowError, ValueError or gave a NaN heading before (math.fsum, unscaled products)
+    for args in ((1e308, 1e308, 0.0), (math.inf, -math.inf, 0.0), (2e9, 0.0, 0.0)):
+        with pytest.raises(CdrError):
+            ros2.decode_pose_stamped(ros2.encode_pose_stamped(*args, 1.0))
+    with pytest.raises(CdrError):
+        ros2.decode_odometry(ros2.encode_odometry(1.0, math.inf, -math.inf, 0.0, 0.0, 0.0))
+    with pytest.raises(CdrError):
+        ros2.decode_twist(ros2.encode_twist(1e308, 1e308))
+    assert math.isclose(ros2.quaternion_yaw(0.0, 0.0, 1e200 * math.sin(0.6), 1e200 * math.cos(0.6)), 1.2, abs_tol=1e-12)
+    assert math.isclose(ros2.quaternion_yaw(0.0, 0.0, 1e-5 * math.sin(0.6), 1e-5 * math.cos(0.6)), 1.2, abs_tol=1e-12)
+
+
 VALID = [ros2.encode_odometry(1.0, 0.5, 0.25, 0.5, 0.1, 0.2), ros2.encode_pose_stamped(1.0, 2.0, 0.3, 5.0), ros2.encode_twist(0.1, 0.2)]
 DECODERS = [ros2.decode_odometry, ros2.decode_pose_stamped, ros2.decode_twist, lambda b: ros2.decode_twist(b, stamped=True)]
 

@@ -30,6 +30,7 @@ def bridge(procs, tmp_path, monkeypatch):  # type: ignore[no-untyped-def]
         yield endpoint, domain, session
 
 
+@pytest.mark.realtime  # deadman and motion timed on the wall clock
 def test_a_dds_robot_is_driven_tracked_and_stopped_through_the_bridge(procs, bridge) -> None:  # type: ignore[no-untyped-def]
     from dds_robot import DdsRobot
 

@@ -78,6 +78,28 @@ def test_settings_refuse_what_would_fail_later() -> None:
     assert s.topics() == {"r0": "/vrpn_mocap/r0/pose", "r1": "/optitrack/body_7/pose"}
 
 
+def test_a_lab_file_refuses_shared_topics_bad_bodies_and_templates_with_the_key_named() -> None:
+    from pathlib import Path
+
+    from services.config.lab import LabError, decode_lab
+
+    base = (Path(__file__).resolve().parent.parent / "deploy" / "labs" / "ros2-mixed.toml").read_text()
+    decode_lab(base)
+    cases = {
+        'ros2 = { namespace = "/r0" }': r"robots\[2\]\.ros2: r2's /r0/cmd_vel \(rmw_zenoh\) is also r0's",  # two drive models on one base
+        'ros2 = { namespace = "r2" }': r"robots\[2\]\.ros2: namespace 'r2': a ROS 2 namespace starts with /",
+        'ros2 = { transport = "dds" }\nbody = "/m/1x"': r"robots\[2\]\.body: ROS 2 topic '/m/1x'",
+    }
+    for new, match in cases.items():
+        with pytest.raises(LabError, match=match):
+            decode_lab(base.replace('ros2 = { transport = "dds" }', new))
+    with pytest.raises(LabError, match=r"must hold \{robot\} once"):
+        decode_lab(base.replace('template = "/vrpn_mocap/{robot}/pose"', 'template = "/vrpn/{x}"'))
+    with pytest.raises(LabError, match="also r0's"):  # the lab's [ros2] namespace would be every robot's
+        decode_lab(base.replace('twist = "plain"', 'twist = "plain"\nnamespace = "/tb3"'))
+
+
+@pytest.mark.realtime  # deadman and motion timed on the wall clock
 @pytest.mark.parametrize("stamped", [False, True])
 def test_the_gateway_drives_through_the_drive_model_and_stops_on_exit(bus, stamped: bool) -> None:  # type: ignore[no-untyped-def]
     gw_session, test_session, _ = bus
@@ -163,9 +185,10 @@ def test_stop_robot_sends_zero_twists(bus) -> None:  # type: ignore[no-untyped-d
     a, b, _ = bus
     side = RosSide(b)
     time.sleep(0.2)  # the subscriber's declaration reaches the router before the publisher's first put
-    stop_robot(a, settings())
+    assert stop_robot(a, settings())
     wait_for(lambda: len(side.twists) >= 1, 5.0, "a zero twist")
     assert all(t[:2] == (0.0, 0.0) for t in side.twists)
+    assert not stop_robot(a, settings(namespace="/nobody"), timeout=0.3)  # no subscriber: said, not assumed
 
 
 def test_tracker_maps_bodies_to_poses_counts_malformed_and_lost(bus) -> None:  # type: ignore[no-untyped-def]
@@ -201,6 +224,10 @@ def test_view_publishes_every_robots_pose_as_pose_stamped(bus) -> None:  # type:
         wait_for(lambda: (pub.put(CODECS["pose"].encode(Pose(robot="r-1", t=1700000000.5, seq=0, x=0.4, y=-0.3, theta=2.0))), got)[1], 5.0, "a PoseStamped")
         pub.put(b"junk")
         wait_for(lambda: view.counters()["rejected"] == 1, 5.0, "the junk counted")
+        # names ROS 2 cannot take: "3pi" (a part starts with a digit), "r_1" (r-1 already has /swarm/demo/r_1/pose)
+        for name in ("3pi", "r_1"):
+            test_session.put(f"swarm/demo/{name}/pose", CODECS["pose"].encode(Pose(robot=name, t=1.0, seq=0, x=0.0, y=0.0, theta=0.0)))
+        wait_for(lambda: view.counters()["unnamed"] == 2, 5.0, lambda: f"unnamed {view.counters()}")
     p = got[0]
     assert (p.x, p.y, p.t, p.frame_id) == (0.4, -0.3, 1700000000.5, "arena") and math.isclose(p.theta, 2.0, abs_tol=1e-12)
-    assert final["robots"] == 1 and final["poses"] >= 1
+    assert final["robots"] == 1 and final["poses"] >= 1 and final["unnamed"] == 2

@@ -45,6 +45,7 @@ def swarm(procs, endpoint: str, *args: str):  # type: ignore[no-untyped-def]
     return procs.start([*SWARM, "ros2", *args, "--mode", "client", "--connect", endpoint, "--status-every", "1"])
 
 
+@pytest.mark.realtime  # deadman and motion timed on the wall clock
 def test_a_hiroz_robot_is_driven_tracked_and_stopped(procs, lab) -> None:  # type: ignore[no-untyped-def]
     endpoint, robot, session = lab
     gw = swarm(procs, endpoint, "robot", "--robot", "r0", "--cmd-timeout", "0.5")
@@ -93,7 +94,8 @@ def test_a_hiroz_robot_is_driven_tracked_and_stopped(procs, lab) -> None:  # typ
     assert gw.wait(10) == 0, gw.output()
     wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] == 0.0, 3.0, "the exit's zero twist at the robot")
     final = gw.wait_for_line("ros2 robot counters")
-    assert "deadman_stops 1" in final or "deadman_stops 2" in final, final
+    counters = dict(p.strip().rsplit(" ", 1) for p in final.split(":", 1)[1].split(","))
+    assert int(counters["deadman_stops"]) in (1, 2), final
     # the robot's body falls silent: the tracker counts it lost once
     robot.stdin.close()
     robot.wait(10)
@@ -142,5 +144,5 @@ def test_a_killed_gateway_leaves_the_robot_driving_until_stop_robot(procs, lab) 
     n = len(events(robot, "cmd_vel"))
     time.sleep(0.5)
     assert len(events(robot, "cmd_vel")) == n and events(robot, "cmd_vel")[-1]["u"] > 0  # nothing stopped it: its last command stands
-    stop_robot(session, convert({"robot": "r0"}, Ros2GatewaySettings))
+    assert stop_robot(session, convert({"robot": "r0"}, Ros2GatewaySettings))
     wait_for(lambda: events(robot, "cmd_vel")[-1]["u"] == 0.0, 5.0, "the last resort's zero twist at the robot")

@@ -32,6 +32,7 @@ from services.real.fakes.lab import FakeLabSettings, FakeOptions
 from services.real.fakes.ros2 import FakeRos2Robot, FakeRos2Settings
 from services.real.gateways.khepera import GatewaySettings, KheperaOptions
 from services.real.gateways.ros2 import Ros2GatewaySettings, Ros2RobotOptions
+from services.real.protocols.ros2 import check_topic
 from services.real.gateways.rab_board import BoardSettings
 from services.real.protocols.khepera import UNITS_PER_MMS_FIRMWARE3
 from services.real.trackers.ros2 import Ros2TrackerOptions, Ros2TrackerSettings
@@ -279,6 +280,11 @@ def _check(lab: Lab, origin: str) -> Lab:
         if isinstance(lab.tracker, Ros2TrackerSection):
             if r.tracker_id is not None:
                 raise fail(f"{key}.tracker_id", f"a ROS 2 tracker names {r.name} by its body's topic (body), not a tracker id")
+            if r.body is not None:
+                try:
+                    check_topic(r.body)
+                except ValueError as exc:
+                    raise fail(f"{key}.body", str(exc)) from None
         elif r.body is not None:
             raise fail(f"{key}.body", f'a body topic is for a ROS 2 tracker ([tracker] kind = "ros2"); SwisTrack sees {r.name} by its tracker id')
         elif lab.tracker.associate:
@@ -303,12 +309,20 @@ def _check(lab: Lab, origin: str) -> Lab:
     try:  # what the children will be given, refused now with the key named
         if lab.tracked():
             lab.tracker_settings()
+        driven: dict[tuple[str, int, str], str] = {}  # (transport, domain, topic) -> the robot whose gateway uses it
         for i, r in enumerate(lab.robots):
             try:
                 if r.kind == "real":
                     lab.gateway_settings(r)
                 elif r.kind == "ros2":
-                    lab.ros2_gateway_settings(r)
+                    g = lab.ros2_gateway_settings(r)
+                    # two drive models on one base would interleave their commands: no ramp, no deadman of either
+                    for topic in g.topics():
+                        where = (g.transport, g.domain if g.transport == "rmw_zenoh" else 0, topic)
+                        if where in driven:
+                            raise fail(f"robots[{i}].ros2", f"{r.name}'s {topic} ({g.transport}) is also {driven[where]}'s: "
+                                       "give each ROS 2 robot its own namespace or topics")  # fmt: skip
+                        driven[where] = r.name
             except SettingsError as exc:
                 raise fail(f"robots[{i}].{'gateway' if r.kind == 'real' else 'ros2'}", str(exc).split(": ", 1)[1]) from None
     except SettingsError as exc:

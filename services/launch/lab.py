@@ -148,9 +148,18 @@ def _stop_wheels(lab: Lab, robot: RobotEntry, rc: int, result: LabResult, sessio
         from services.real.gateways.ros2 import stop_robot
 
         r2 = lab.ros2_gateway_settings(robot)
-        stop_robot(session, r2)  # a publish has no acknowledgement to wait for: sent is all that can be said
-        result.wheels_zeroed.append(robot.name)
-        log.warning("%s: its gateway ended with status %d; swarm lab sent zero twists on %s itself", robot.name, rc, r2.topics()[0])
+        try:
+            heard = stop_robot(session, r2)  # a publish has no acknowledgement: a matched subscriber is what can be known
+        except Exception as exc:  # the run's verdict must still be given, whatever the session says
+            log.error("%s: zero twists could not be sent: %s", robot.name, exc)
+            heard = False
+        if heard:
+            result.wheels_zeroed.append(robot.name)
+            log.warning("%s: its gateway ended with status %d; swarm lab sent zero twists on %s itself", robot.name, rc, r2.topics()[0])
+        else:
+            result.not_stopped.append(robot.name)
+            log.error("%s: its gateway ended with status %d and no subscriber of %s was there for swarm lab's zero twists: "
+                      "it may still be driving; STOP IT BY HAND", robot.name, rc, r2.topics()[0])  # fmt: skip
         return
     s = lab.gateway_settings(robot)
     t0 = time.monotonic()

@@ -16,17 +16,20 @@ from services.config.scenario import ScenarioError, decode_scenario
 from services.record.mcap_io import MANIFEST, STATS, bus_messages, read_metadata, say_rejected
 
 
+RATES_APART = 1.25  # robots whose median frame periods differ by this factor or more come from sources of different rates
+
+
 def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[NDArray, NDArray, int, float]:
     """Every robot's poses at common instants: (times (T,) [s], poses (T, N, 3), instants left out, grid step [s]).
 
     per[robot]: (T_i, 4) rows of (t [s], x [m], y [m], theta [rad]), sorted by t; the robots in the dict's order.
     When every robot was recorded at the same instants (a simulated run) those instants are used as they are.
-    Otherwise (a tracker's or a mixed run's camera times) the poses are resampled on a grid of the slowest
-    robot's median frame period over the time all robots were seen: x and y linearly, theta along the shorter
-    arc; an instant that falls in a gap of a robot longer than ``max_gap`` (default 1.5 of that robot's own
-    median frame period) is left out, not interpolated across, and counted. Robots of different rates (a 30 Hz
-    camera's and a 15.6 Hz simulator's) are so compared at the coarser one's instants, each gap judged by its
-    own source's rate.
+    Otherwise (a tracker's or a mixed run's camera times) the poses are resampled on a grid of the median
+    frame period over the time all robots were seen: x and y linearly, theta along the shorter arc; an instant
+    that falls in a gap longer than ``max_gap`` (default 1.5 frame periods) of any robot is left out, not
+    interpolated across, and counted. Robots of rates :data:`RATES_APART` or more apart (a 30 Hz camera's and a
+    15.6 Hz simulator's) are compared at the slowest one's instants instead, each robot's gaps judged by 1.5 of
+    its own median period (the median period of all would be the camera's, and the simulator's every pose a gap).
     """
     stamps = [frozenset(v[:, 0].tolist()) for v in per.values()]
     if all(st == stamps[0] for st in stamps):
@@ -35,12 +38,17 @@ def align_poses(per: dict[str, NDArray], max_gap: float | None = None) -> tuple[
         poses = np.stack([v[i, 1:] for v, i in zip(per.values(), idx)], axis=1)
         step = float(np.median(np.diff(times))) if times.size > 1 else 0.0
         return times, poses, 0, step
-    if any(v.shape[0] < 2 for v in per.values()):
+    medians = [float(np.median(np.diff(v[:, 0]))) for v in per.values() if v.shape[0] > 1]
+    if not medians:
         raise ValueError("too few poses to align: each robot needs at least 2")
-    periods = [float(np.median(np.diff(v[:, 0]))) for v in per.values()]
-    step = max(periods)
-    if not min(periods) > 0:
+    if not min(medians) > 0:
         raise ValueError("the poses' time stamps do not increase")
+    if max(medians) < RATES_APART * min(medians):  # one rate (a camera's misses move a median a little): one grid, one gap
+        step = float(np.median(medians))
+        periods = [step] * len(per)
+    else:  # robots of different sources: the coarser one's instants, each robot's gaps by its own rate
+        step = max(medians)
+        periods = [float(np.median(np.diff(v[:, 0]))) if v.shape[0] > 1 else step for v in per.values()]
     t0 = max(float(v[0, 0]) for v in per.values())
     t1 = min(float(v[-1, 0]) for v in per.values())
     if t1 < t0:

@@ -4,7 +4,9 @@ Each robot's ``Pose`` on ``swarm/<swarm>/<robot>/pose`` (simulated, tracked or r
 ROS 2 topic ``<prefix>/<robot>/pose`` (default prefix ``/swarm/<swarm>``; frame ``arena``), by one ROS 2 node
 (``swarm_view``) of our Zenoh session, so ``ros2 topic echo`` or RViz2/Foxglove on the ROS 2 side show the
 swarm (over rmw_zenoh natively; over DDS through zenoh-plugin-ros2dds). A robot whose name is not a ROS 2
-name (``r-0``) is published as ``r_0``. Bad payloads are counted by the codec (``rejected``), never a crash.
+name is published with ``-`` as ``_`` (``r-0`` -> ``r_0``); one that still is not (``3pi``), or that would share
+another's topic (``r-0`` beside ``r_0``), is not published: counted (``unnamed``) and named in one warning.
+Bad payloads are counted by the codec (``rejected``), never a crash.
 """
 
 from __future__ import annotations
@@ -51,28 +53,55 @@ class Ros2View:
         self.s = s
         self.keys = Keys(s.swarm)
         self.rejections = Rejections()
-        self.stats = {"poses": 0}
-        self._pubs: dict[str, RosPublisher] = {}
+        self.stats = {"poses": 0, "unnamed": 0}
+        self._pubs: dict[str, RosPublisher | None] = {}  # None: a robot ROS 2 cannot name (counted, warned once)
+        self._topics: dict[str, str] = {}  # topic -> its robot
         self._lock = threading.Lock()
+        self._closed = False
 
     def counters(self) -> dict[str, int]:
-        return {**self.stats, "robots": len(self._pubs), "rejected": self.rejections.total}
+        return {**self.stats, "robots": sum(p is not None for p in self._pubs.values()), "rejected": self.rejections.total}
+
+    def _publisher(self, node: RosNode, robot: str) -> RosPublisher | None:
+        topic = f"{self.s.topic_prefix}/{robot.replace('-', '_')}/pose"
+        try:
+            check_topic(topic)
+            if topic in self._topics:
+                raise ValueError(f"{topic} is already {self._topics[topic]}'s")
+        except ValueError as exc:
+            log.warning("robot %s is not published to ROS 2: %s", robot, exc)
+            return None
+        self._topics[topic] = robot
+        return node.publisher(topic, POSE_STAMPED)  # its tokens then show it in the ROS 2 graph
 
     def run(self, stop: threading.Event) -> dict[str, int]:
         with ExitStack() as stack:
-            node = RosNode(self.session, stack, self.s.transport, self.s.domain, "", "swarm_view")
+            # the node and the publishers its callback declares live in their own stack, undeclared last: after the
+            # subscriber (no new pose comes) and after closing (an in-flight callback has finished under the lock)
+            pubs = stack.enter_context(ExitStack())
+            node = RosNode(self.session, pubs, self.s.transport, self.s.domain, "", "swarm_view")
 
             def on_pose(sample: zenoh.Sample) -> None:
                 pose = CODECS["pose"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections)
                 if pose is None:
                     return
-                with self._lock:
-                    pub = self._pubs.get(pose.robot)
-                    if pub is None:  # declared on the robot's first pose (its tokens then show it in the ROS 2 graph)
-                        pub = self._pubs[pose.robot] = node.publisher(f"{self.s.topic_prefix}/{pose.robot.replace('-', '_')}/pose", POSE_STAMPED)
+                with self._lock:  # the publishers are declared here, on the robot's first pose, and undeclared after closing
+                    if self._closed:
+                        return
+                    if pose.robot not in self._pubs:
+                        self._pubs[pose.robot] = self._publisher(node, pose.robot)
+                    pub = self._pubs[pose.robot]
+                    if pub is None:
+                        self.stats["unnamed"] += 1
+                        return
                     self.stats["poses"] += 1
-                pub.publish(encode_pose_stamped(pose.x, pose.y, pose.theta, pose.t, self.s.frame_id))
+                    pub.publish(encode_pose_stamped(pose.x, pose.y, pose.theta, pose.t, self.s.frame_id))
 
+            def close() -> None:
+                with self._lock:
+                    self._closed = True
+
+            stack.callback(close)
             stack.enter_context(self.session.declare_subscriber(self.keys.every("pose"), on_pose))
             while not stop.wait(self.s.status_every):
                 log.info("ros2 view status: %s", self.counters())

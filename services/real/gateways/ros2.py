@@ -68,6 +68,8 @@ class Ros2RobotOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_
         if self.min_period > 1.0 / self.rate:
             raise ValueError(f"min_period {self.min_period:g} s is longer than the command period of {1.0 / self.rate:g} s")
         if self.namespace:
+            if not self.namespace.startswith("/"):
+                raise ValueError(f"namespace {self.namespace!r}: a ROS 2 namespace starts with / (/{self.namespace})")
             qualify(self.namespace, "x")  # a bad namespace is refused here, not at the first command
 
 
@@ -139,9 +141,16 @@ class Ros2Gateway:
                 self._malformed_noted = now
                 log.warning("%s: dropped malformed odometry on %s (%d so far): %s", self.s.robot, key, self.stats["malformed_odometry"], exc)
             return
-        if self._odom is not None:
-            self._odom.send(robot=self.s.robot, t=time.time(), u=o.u, omega=o.omega, x=o.x, y=o.y, theta=o.theta)
-            self.stats["odometry"] += 1
+        pub = self._odom  # (None from the exit on: a sample arriving then is dropped, not sent on an undeclared key)
+        if pub is None:
+            return
+        try:
+            pub.send(robot=self.s.robot, t=time.time(), u=o.u, omega=o.omega, x=o.x, y=o.y, theta=o.theta)
+        except ValueError as exc:  # what the wire contract refuses (the decoder should have): counted, never raised here
+            self.stats["malformed_odometry"] += 1
+            log.warning("%s: odometry not sent: %s", self.s.robot, exc)
+            return
+        self.stats["odometry"] += 1
 
     def _send(self, pub: RosPublisher, wheels: tuple[float, float]) -> None:
         u, omega = twist_of(self.s, wheels)
@@ -171,7 +180,8 @@ class Ros2Gateway:
     def _drive(self, pub: RosPublisher, stop: threading.Event) -> None:
         period = 1.0 / self.s.rate
         with self._lock:
-            self._send(pub, self.drive.stop(time.monotonic()))  # a robot may still have an old command: zero first
+            zero = self.drive.stop(time.monotonic())
+        self._send(pub, zero)  # a robot may still have an old command: zero first (sent outside the lock, as every command)
         next_at = time.monotonic() + period
         last_cmd = -float("inf")
         status_at = time.monotonic() + self.s.status_every
@@ -208,16 +218,19 @@ class Ros2Gateway:
             self.stats["twist_commands"] += 1
 
 
-def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3) -> None:
+def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3, timeout: float = 2.0) -> bool:
     """The last resort for a robot whose gateway died without its exit (SIGKILL, a crash): zero twists on its
-    ``cmd_vel``, taken from the drive model like every command, from a node of ``session`` (a few times: the
-    robot's subscription may be a moment away on the router)."""
+    ``cmd_vel``, taken from the drive model like every command, from a node of ``session`` (a few times). True when a
+    subscriber of that topic (the robot's, or the DDS bridge's route to it) matched within ``timeout`` [s] and so was
+    sent them; False: nobody heard them (the router or the robot is gone), the robot may still be driving."""
     cmd_topic, _ = s.topics()
     with ExitStack() as stack:
         node = RosNode(session, stack, s.transport, s.domain, s.namespace or f"/{s.robot}", f"swarm_stop_{s.robot.replace('-', '_')}")
         pub = node.publisher(cmd_topic, s.twist_type)
+        heard = pub.wait_matched(timeout)
         zero = DriveModel(s, 1.0 / s.rate).stop(time.monotonic())
         for _ in range(repeats):
             u, omega = twist_of(s, zero)
             pub.publish(encode_twist(u, omega, stamped=s.twist == "stamped", t=time.time(), frame_id=s.frame_id))
             time.sleep(0.05)
+    return heard

@@ -41,6 +41,15 @@ class RosPublisher:
         self._seq = 0
         self._lock = threading.Lock()
 
+    def wait_matched(self, timeout: float) -> bool:
+        """True once a subscriber of this topic is known to the session (the robot's, or the DDS bridge's route)."""
+        deadline = time.monotonic() + timeout
+        while not self._pub.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
     def publish(self, payload: bytes) -> None:
         with self._lock:
             self._seq += 1

@@ -38,6 +38,9 @@ DEFAULT_QOS = "::,10:,:,:,,"
 ATTACHMENT = struct.Struct("<qqB16s")  # sequence number, source timestamp [ns], GID length (16), GID
 GID_SIZE = 16
 LIVELINESS = "@ros2_lv"
+# [m, m/s, rad/s] a finite value beyond this is no robot's (1e308 is finite, and two of them overflow a sum on the
+# consumer's side, e.g. the fast finiteness test of schemas.messages): refused here as malformed
+LARGEST = 1e9
 
 
 class CdrError(ValueError):
@@ -160,8 +163,10 @@ def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
     """Heading [rad] in (-pi, pi] of a quaternion (the rotation's yaw, ZYX convention), of any norm (the form
     ``w^2 + x^2 - y^2 - z^2`` rather than ``1 - 2 (y^2 + z^2)``: a driver's quaternion need not be unit);
     CdrError for a zero one, which is no rotation."""
-    if x * x + y * y + z * z + w * w < 1e-12:
+    scale = max(abs(x), abs(y), abs(z), abs(w))
+    if not scale > 1e-6:
         raise CdrError("a zero quaternion has no heading")
+    x, y, z, w = x / scale, y / scale, z / scale, w / scale  # a quaternion of 1e200 would overflow the products
     return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
@@ -220,7 +225,7 @@ def _decode(data: bytes, ros_type: str) -> Any:
 
 
 def _finite(what: str, *values: float) -> None:
-    if not math.isfinite(math.fsum(values)):  # NaN and infinities spread through a sum; overflow is refused too
+    if not all(math.isfinite(v) for v in values):  # (not a sum: inf - inf and 1e308 + 1e308 raise in math.fsum)
         raise CdrError(f"{what} holds a non-finite number: {values}")
 
 
@@ -257,6 +262,8 @@ def decode_twist(data: bytes, *, stamped: bool = False) -> tuple[float, float]:
     tw = m.twist if stamped else m
     u, omega = float(tw.linear.x), float(tw.angular.z)
     _finite("Twist", u, omega, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y)
+    if max(abs(u), abs(omega)) > LARGEST:
+        raise CdrError(f"Twist out of any robot's range (|u|, |omega| > {LARGEST:g}): {(u, omega)}")
     return u, omega
 
 
@@ -265,7 +272,10 @@ def decode_pose_stamped(data: bytes) -> PlanarPose:
     m = _decode(data, POSE_STAMPED)
     p, q = m.pose.position, m.pose.orientation
     _finite("PoseStamped", p.x, p.y, p.z, q.x, q.y, q.z, q.w)
-    return PlanarPose(_stamp(m.header), float(p.x), float(p.y), quaternion_yaw(q.x, q.y, q.z, q.w), str(m.header.frame_id))
+    out = PlanarPose(_stamp(m.header), float(p.x), float(p.y), quaternion_yaw(q.x, q.y, q.z, q.w), str(m.header.frame_id))
+    if max(abs(out.x), abs(out.y)) > LARGEST:
+        raise CdrError(f"PoseStamped out of any arena (|x|, |y| > {LARGEST:g} m): {out}")
+    return out
 
 
 def decode_odometry(data: bytes) -> PlanarOdometry:
@@ -273,4 +283,7 @@ def decode_odometry(data: bytes) -> PlanarOdometry:
     m = _decode(data, ODOMETRY)
     p, q, tw = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist
     _finite("Odometry", p.x, p.y, q.x, q.y, q.z, q.w, tw.linear.x, tw.angular.z)
-    return PlanarOdometry(_stamp(m.header), float(p.x), float(p.y), quaternion_yaw(q.x, q.y, q.z, q.w), float(tw.linear.x), float(tw.angular.z))
+    out = PlanarOdometry(_stamp(m.header), float(p.x), float(p.y), quaternion_yaw(q.x, q.y, q.z, q.w), float(tw.linear.x), float(tw.angular.z))
+    if max(abs(out.x), abs(out.y), abs(out.u), abs(out.omega)) > LARGEST:
+        raise CdrError(f"Odometry out of any robot's range (|value| > {LARGEST:g}): {out}")
+    return out

@@ -16,6 +16,7 @@ loss (its robot's agent then runs on its own prediction until the body is seen a
 from __future__ import annotations
 
 import logging
+import string
 import threading
 import time
 from contextlib import ExitStack
@@ -46,6 +47,15 @@ class Ros2TrackerOptions(FrameSettings, frozen=True, kw_only=True, forbid_unknow
     lost_after: Annotated[float, msgspec.Meta(gt=0, le=60.0, description="[s]")] = 1.0
     status_every: Seconds = 10.0
 
+    def __post_init__(self) -> None:
+        try:
+            fields = [f for _, f, _, _ in string.Formatter().parse(self.template) if f is not None]
+        except ValueError:  # a lone brace
+            fields = []
+        if fields != ["robot"]:
+            raise ValueError(f"the topic template {self.template!r} must hold {{robot}} once and nothing else in braces, e.g. /vrpn_mocap/{{robot}}/pose")
+        check_topic(self.template.format(robot="r0"))
+
     def frame(self) -> FrameSettings:
         return FrameSettings(heading_offset=self.heading_offset, heading_sign=self.heading_sign, origin=self.origin)
 
@@ -58,8 +68,7 @@ class Ros2TrackerSettings(Ros2TrackerOptions, frozen=True, kw_only=True, forbid_
     robots: list[Name] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if "{robot}" not in self.template:
-            raise ValueError(f"the topic template {self.template!r} must hold {{robot}}, e.g. /vrpn_mocap/{{robot}}/pose")
+        super().__post_init__()
         topics = self.topics()
         if not topics:
             raise ValueError("give the bodies (--body r0=/vrpn_mocap/r0/pose) or the robots of the template (--robots r0,r1)")
