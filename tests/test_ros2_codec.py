@@ -14,7 +14,7 @@ from services.real.protocols.ros2 import CdrError
 
 
 def test_type_hashes_are_jazzys() -> None:
-    # the prefixes observed on the wire from a Jazzy node (../shared/reference/PROTOCOLS.md): a wrong hash is never delivered
+    # the prefixes observed on the wire from a Jazzy node (the protocol facts this was built from): a wrong hash is never delivered
     seen = {ros2.TWIST: "9c45bf16fe09", ros2.TWIST_STAMPED: "5f0fcd4f81d5", ros2.ODOMETRY: "3cc97dc7fb75", ros2.POSE_STAMPED: "10f3786d7d40"}
     for t, prefix in seen.items():
         h = ros2.type_hash(t)

@@ -115,7 +115,7 @@ class Ros2Gateway:
         self._lock = threading.Lock()
         self._arrived = threading.Event()
         self._odom: Publication | None = None
-        self._malformed_noted = -float("inf")
+        self._malformed = Rejections(logger=log)  # the robot's CDR refused (not the twists': those are self.rejections)
 
     def counters(self) -> dict[str, int]:
         """The gateway's counters, its drive model's, and the twists refused (bad payloads and non-finite values)."""
@@ -136,10 +136,7 @@ class Ros2Gateway:
             o = decode_odometry(payload)
         except CdrError as exc:
             self.stats["malformed_odometry"] += 1
-            now = time.monotonic()
-            if now - self._malformed_noted >= 5.0:
-                self._malformed_noted = now
-                log.warning("%s: dropped malformed odometry on %s (%d so far): %s", self.s.robot, key, self.stats["malformed_odometry"], exc)
+            self._malformed.add(key, "malformed", str(exc))  # one warning line per key at most every 5 s, with the count
             return
         pub = self._odom  # (None from the exit on: a sample arriving then is dropped, not sent on an undeclared key)
         if pub is None:
@@ -193,12 +190,7 @@ class Ros2Gateway:
             if now < next_at:
                 if self._arrived.is_set():
                     if now >= last_cmd + self.s.min_period:
-                        self._arrived.clear()
-                        with self._lock:
-                            wheels = self.drive.command(time.monotonic())
-                        last_cmd = time.monotonic()
-                        self._send(pub, wheels)
-                        self.stats["twist_commands"] += 1
+                        last_cmd = self._command(pub)
                         self.stats["arrival_commands"] += 1
                         continue
                     stop.wait(min(last_cmd + self.s.min_period, next_at) - now)  # held by min_period
@@ -210,12 +202,17 @@ class Ros2Gateway:
                 next_at = now
             next_at += period
             self.stats["periods"] += 1
-            self._arrived.clear()
-            with self._lock:
-                wheels = self.drive.command(time.monotonic())
-            last_cmd = time.monotonic()
-            self._send(pub, wheels)
-            self.stats["twist_commands"] += 1
+            last_cmd = self._command(pub)
+
+    def _command(self, pub: RosPublisher) -> float:
+        """The drive model's command now, sent (the latest twist with it: the arrival flag is cleared); when [monotonic s]."""
+        self._arrived.clear()
+        with self._lock:
+            wheels = self.drive.command(time.monotonic())
+        at = time.monotonic()
+        self._send(pub, wheels)
+        self.stats["twist_commands"] += 1
+        return at
 
 
 def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3, timeout: float = 2.0) -> bool:

@@ -25,6 +25,7 @@ from typing import Annotated
 import msgspec
 import zenoh
 
+from schemas.codec import Rejections
 from schemas.keys import Keys
 from services.config.settings import Name, Seconds
 from services.real.gateways.ros2 import Domain
@@ -97,7 +98,7 @@ class Ros2Tracker:
         self.heard: dict[str, float] = {}  # robot -> when its body was last heard [monotonic s]
         self.lost: set[str] = set()
         self._lock = threading.Lock()
-        self._noted = -float("inf")
+        self._malformed = Rejections(logger=log)
 
     def counters(self) -> dict[str, int]:
         return dict(self.stats)
@@ -109,10 +110,7 @@ class Ros2Tracker:
                 p = decode_pose_stamped(payload)
             except CdrError as exc:
                 self.stats["malformed"] += 1
-                now = time.monotonic()
-                if now - self._noted >= 5.0:
-                    self._noted = now
-                    log.warning("dropped a malformed pose of %s on %s (%d so far): %s", robot, key, self.stats["malformed"], exc)
+                self._malformed.add(key, "malformed", str(exc))  # one warning line per key at most every 5 s, with the count
                 return
             arena = to_arena(self.frame, p.x, p.y, p.theta)
             if arena is None:
