@@ -83,7 +83,11 @@ class RangeBearingNoise:
     def diagonal(cls, sigma_range: float, sigma_bearing: float) -> "RangeBearingNoise":
         if not (sigma_range > 0 and sigma_bearing > 0):
             raise ValueError(f"sigma_range and sigma_bearing must be > 0, got {sigma_range}, {sigma_bearing}")
-        return cls(((sigma_range**2, 0.0), (0.0, sigma_bearing**2)))
+        try:
+            variances = (sigma_range**2, sigma_bearing**2)
+        except OverflowError:  # a float's ** raises rather than giving inf (sigma above ~1.3e154)
+            raise ValueError(f"sigma_range and sigma_bearing must be finite when squared, got {sigma_range}, {sigma_bearing}") from None
+        return cls(((variances[0], 0.0), (0.0, variances[1])))
 
     @classmethod
     def full(cls, covariance: ArrayLike) -> "RangeBearingNoise":
