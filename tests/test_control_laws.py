@@ -66,6 +66,14 @@ def test_rendezvous_ignores_a_stale_joint_pair() -> None:
     for a, b in zip(rendezvous(joint, Gains()), rendezvous(plain, Gains())):
         np.testing.assert_array_equal(a, b)
     sliced = Moments(px=r[0][:, :3], py=r[3][:, :3], cos_a=r[2][:, :3], sin_a=r[1][:, :3], valid=valid[:, :3], px_sin_a=r[0:2])
+    assert sliced.joint() is None
     u, w = rendezvous(sliced, Gains())
     np.testing.assert_allclose(u, Gains().k_u * np.where(valid[:, :3], r[0][:, :3], 0).sum(-1))
     np.testing.assert_allclose(w, Gains().k_omega * np.where(valid[:, :3], r[1][:, :3], 0).sum(-1))
+    # moments laid out by an estimator, whose px is then rebound (re-sliced, replaced): the pair is no longer used
+    for laid in (Moments.laid_out(r.copy(), valid), joint):
+        assert laid.joint() is not None
+        laid.px = laid.px * 2.0
+        assert laid.joint() is None
+        u, _ = rendezvous(laid, Gains())
+        np.testing.assert_allclose(u, Gains().k_u * np.where(valid, 2.0 * r[0], 0).sum(-1))

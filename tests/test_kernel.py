@@ -64,24 +64,59 @@ def test_walk_is_the_box_muller_step_within_4_ulp_of_float64_and_moves_only_rows
     assert (np.abs(ref - z[:, :2]) / sigma).max() < 2e-6
 
 
-def test_local_sums_are_the_moments_within_float32_error_and_as_numpy_computes_them() -> None:
+def _rotated_reference(m: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """(4, A, K) float32 odometry-frame sums -> the robot frame as ParticleBelief's numpy reference rotates them."""
+    from agents.core.geometry import rotate_pairs_to_local
+
+    r = np.empty(m.shape)
+    rotate_pairs_to_local(m.astype(np.float64), np.cos(th)[:, None], np.sin(th)[:, None], r[0::2], r[3::-2])
+    return r
+
+
+def test_moments_are_the_weighted_means_within_float32_error_and_as_numpy_computes_them() -> None:
     k = _compiled()
     rng = np.random.default_rng(12)
     for a, slots, p in [(1, 3, 512), (5, 7, 500), (2, 1, 3)]:  # 500 and 3: a tail shorter than the 8 lanes
         q = rng.normal(size=(2, a, slots, p)).astype(np.float32)
         w = rng.random((a, slots, p), dtype=np.float32)
         w /= w.sum(-1, keepdims=True)
-        o = rng.normal(size=(2, a)).astype(np.float32)
-        o[:, 0] = q[:, 0, 0, 0]  # a particle exactly at the robot: |d| floored, no NaN
-        got = k.local_sums(q.reshape(2, a * slots, p), w.reshape(1, a * slots, p), o[:, :, None], slots).reshape(4, a, slots)
+        odom = rng.normal(size=(a, 3)) * [1, 1, 3]
+        odom[0, :2] = q[:, 0, 0, 0]  # a particle exactly at the robot: |d| floored, no NaN
+        o = odom[:, :2].T.astype(np.float32)
+        got = k.moments(q, w, odom)
+        assert got.shape == (4, a, slots) and got.dtype == np.float64 and np.isfinite(got).all()
+        # float64 truth: the weighted mean offset and mean unit vector, rotated into the robot frame by R(-theta)
         d = q.astype(np.float64) - o.astype(np.float64)[:, :, None, None]
         unit = d / np.maximum(np.sqrt((d * d).sum(0)), 1e-9)
-        truth = np.einsum("akp,cakp->cak", w.astype(np.float64), np.concatenate([d, unit]))
-        assert np.isfinite(got).all()
+        local = np.einsum("akp,cakp->cak", w.astype(np.float64), np.concatenate([d, unit]))
+        c, s = np.cos(odom[:, 2])[:, None], np.sin(odom[:, 2])[:, None]
+        truth = np.stack([c * local[0] + s * local[1], c * local[3] - s * local[2], c * local[2] + s * local[3], c * local[1] - s * local[0]])
         assert np.abs(got - truth).max() < 1e-6
+        # the numpy reference's float32 pass then its float64 rotation: within float32 error of the kernel's sums
         lb = np.empty((5, a, slots, p), np.float32)
         ref = pb._local_block(q, w, o[:, :, None, None], (lb[0:2], lb[2:4], lb[2], lb[3], lb[4], lb[:4]))
-        assert np.abs(got - ref).max() < 2e-6
+        assert np.abs(got - _rotated_reference(ref, odom[:, 2])).max() < 2e-6
+        # and the rotation is the reference's own, bit for bit: at theta 0 the kernel's float32 sums come out as they are
+        flat = odom.copy()
+        flat[:, 2] = 0.0
+        sums = k.moments(q, w, flat)[[0, 3, 2, 1]].astype(np.float32)  # dx, dy, unit x, unit y
+        assert k.moments(q, w, odom).tobytes() == _rotated_reference(sums, odom[:, 2]).tobytes()
+
+
+def test_the_kernel_refuses_arrays_of_the_wrong_shape_or_layout() -> None:
+    k = _compiled()
+    q = np.zeros((2, 2, 3, 8), np.float32)
+    w = np.ones((2, 3, 8), np.float32)
+    with pytest.raises(ValueError, match="expected"):
+        k.moments(q, w[:1], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="contiguous"):
+        k.moments(np.zeros((2, 2, 3, 16), np.float32)[..., ::2], w, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="expected"):
+        k.walk(q, np.zeros((2, 2, 3, 4), np.float32), np.float32(-0.1))
+    with pytest.raises(ValueError, match="expected"):
+        k.walk(q, np.zeros_like(q), np.zeros(3, np.float32))  # a scale per row, for 3 rows of 2
+    with pytest.raises(ValueError, match="contiguous"):
+        k.walk(np.zeros((2, 2, 3, 16), np.float32)[..., ::2], np.zeros_like(q), np.float32(-0.1))
 
 
 def test_the_avx2_and_the_baseline_code_give_the_same_bits() -> None:
@@ -90,15 +125,15 @@ def test_the_avx2_and_the_baseline_code_give_the_same_bits() -> None:
     q0 = rng.normal(size=(2, 9, 3 * 500)).astype(np.float32)
     uni = rng.random((2, 9, 3 * 500), dtype=np.float32)
     scale = np.linspace(-0.3, 0.0, 9).astype(np.float32)
-    w = rng.random((1, 27, 500), dtype=np.float32)
-    o = rng.normal(size=(2, 9, 1)).astype(np.float32)
+    w = rng.random((9, 3, 500), dtype=np.float32)
+    odom = rng.normal(size=(9, 3))
     out = {}
     try:
         for baseline in (False, True):
             k.use_baseline(baseline)
             q = q0.copy()
             k.walk(q, uni, scale)
-            out[baseline] = (q, k.local_sums(q.reshape(2, 27, 500), w, o, 3), k.isa())
+            out[baseline] = (q, k.moments(q.reshape(2, 9, 3, 500), w, odom), k.isa())
     finally:
         k.use_baseline(False)
     assert out[True][2] == "baseline"
@@ -126,10 +161,39 @@ def test_the_estimator_on_the_kernel_draws_the_same_numbers_and_agrees_with_nump
     a, b = states["numpy"], states["compiled"]
     assert gens["numpy"].random() == gens["compiled"].random()  # the same draws, consumed alike
     assert np.abs(a.q - b.q).max() < 1e-6
-    ma, mb = est["numpy"]._local_unit(a, odom), est["compiled"]._local_unit(b, odom)
-    assert ma.shape == mb.shape == (4, 4, 3) and np.abs(ma - mb).max() < 1e-5
+    ma, mb = est["numpy"].moments(a, odom, 1.0), est["compiled"].moments(b, odom, 1.0)
+    for f in ("px", "py", "cos_a", "sin_a"):
+        x, y = getattr(ma, f), getattr(mb, f)
+        assert x.shape == y.shape == (4, 3) and np.abs(x - y).max() < 1e-5
     # with the kernel the numbers do differ (by rounding): the kernel really ran
     assert a.q.tobytes() != b.q.tobytes()
+
+
+@pytest.mark.parametrize("kernel", kernels.KERNELS)
+def test_a_step_without_readings_in_one_call_is_the_prediction_then_the_moments_bit_for_bit(kernel: str) -> None:
+    if kernel == "compiled":
+        _compiled()
+    est = pb.ParticleBelief(NOISE, n_particles=300, kernel=kernel)
+    rng0 = np.random.default_rng(21)
+    states = [est.init_state(3, 4) for _ in range(2)]
+    q0 = rng0.normal(size=(2, 3, 4, 300)).astype(np.float32)
+    w0 = rng0.random((3, 4, 300), dtype=np.float32)
+    for s in states:
+        s.q[...] = q0
+        s.w[...] = w0 / w0.sum(-1, keepdims=True)
+        s.initialized[...] = True
+        s.t_obs[...] = 0.5
+    odom = rng0.normal(size=(3, 3))
+    gens = [np.random.default_rng(3), np.random.default_rng(3)]
+    for dt in (0.064, 0.0, 0.128):  # dt 0: no walk, the moments alone
+        est.predict(states[0], dt, gens[0])
+        apart = est.moments(states[0], odom, 1.0)
+        joint = est.predict_moments(states[1], dt, gens[1], odom, 1.0)
+        assert states[0].q.tobytes() == states[1].q.tobytes()
+        for f in ("px", "py", "cos_a", "sin_a", "valid"):
+            assert getattr(apart, f).tobytes() == getattr(joint, f).tobytes(), f
+        assert joint.joint() is not None
+    assert gens[0].random() == gens[1].random()
 
 
 def test_a_batch_on_the_kernel_still_equals_each_agent_alone(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -35,12 +35,22 @@ class Observations:
         return int(self.agent.shape[0])
 
 
+def same_elements(a: NDArray, b: NDArray) -> bool:
+    """Are ``a`` and ``b`` the same elements (same memory, shape, strides and type)?"""
+    return a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype and a.ctypes.data == b.ctypes.data
+
+
 @dataclass
 class Moments:
     """Expectations over the belief the control laws need, each (A, K).
 
     px, py: E[p] [m] (``px = E[e cos a]``, Eq. 14); cos_a, sin_a: E[cos a], E[sin a];
     valid: slot holds a usable estimate (initialised, and fresh enough under stop-and-go).
+
+    px_sin_a: optionally a (2, A, K) array whose halves are ``px`` and ``sin_a`` (the rendezvous law then masks and
+    sums both in one numpy call each: the same numbers); checked once here, and dropped if its halves are not
+    exactly those elements. :meth:`joint` gives it only while ``px`` and ``sin_a`` are still the arrays it was
+    checked against (rebinding either, to a re-sliced or replaced array, turns it off).
     """
 
     px: NDArray
@@ -48,9 +58,30 @@ class Moments:
     cos_a: NDArray
     sin_a: NDArray
     valid: NDArray[np.bool_]
-    # (2, A, K) whose halves px and sin_a are (views), when the estimator built them so: the rendezvous law then
-    # masks and sums both in one numpy call each (the same numbers). None: px and sin_a are separate arrays.
     px_sin_a: NDArray | None = field(default=None, repr=False, compare=False)
+    # (px, sin_a) as px_sin_a's halves were found to be: an identity test per use instead of comparing the elements'
+    # addresses again (ndarray.ctypes costs about 2 us, as much as the law's sums for one robot)
+    _halves: tuple[NDArray, NDArray] | tuple[()] = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        both = self.px_sin_a
+        if both is not None and not self._halves:
+            if same_elements(both[0], self.px) and same_elements(both[1], self.sin_a):
+                self._halves = (self.px, self.sin_a)
+            else:
+                self.px_sin_a = None
+
+    @classmethod
+    def laid_out(cls, r: NDArray, valid: NDArray[np.bool_]) -> "Moments":
+        """Moments from one (4, A, K) array laid out [px, sin_a, cos_a, py] (px and sin_a side by side, by
+        construction: no check needed)."""
+        px, sin_a = r[0], r[1]
+        return cls(px=px, py=r[3], cos_a=r[2], sin_a=sin_a, valid=valid, px_sin_a=r[0:2], _halves=(px, sin_a))
+
+    def joint(self) -> NDArray | None:
+        """``px_sin_a`` while ``px`` and ``sin_a`` are still its halves, else None."""
+        h = self._halves
+        return self.px_sin_a if h and h[0] is self.px and h[1] is self.sin_a else None
 
 
 @dataclass

@@ -29,16 +29,10 @@ class Gains:
             raise ValueError(f"gains must be > 0, got k_u={self.k_u}, k_omega={self.k_omega}")
 
 
-def _is_view(a: NDArray, b: NDArray) -> bool:
-    """Are ``a`` and ``b`` the same elements (same memory, shape and strides)? A ``Moments`` whose ``px`` or ``sin_a``
-    was replaced or re-sliced while ``px_sin_a`` was kept must not be summed through the stale pair."""
-    return a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype and a.ctypes.data == b.ctypes.data
-
-
 def rendezvous(m: Moments, gains: Gains) -> tuple[NDArray, NDArray]:
     """``u = K_u sum_j E[e cos a]``, ``omega = K_omega sum_j E[sin a]`` (Eq. 14; Eq. 6/10 on point estimates)."""
-    both = m.px_sin_a
-    if both is not None and _is_view(both[0], m.px) and _is_view(both[1], m.sin_a):
+    both = m.joint()
+    if both is not None:
         # px and sin_a side by side: mask and sum both at once (each row's sum over its slots in the same order)
         sums = np.add.reduce(np.where(m.valid, both, 0.0), axis=-1)
         return gains.k_u * sums[0], gains.k_omega * sums[1]

@@ -63,6 +63,12 @@ class Estimator(ABC):
         estimators whose moments are elementwise per slot or reduce per slot only."""
         return self.moments(state, odom, t)
 
+    def predict_moments(self, state: Any, dt: float, rng: np.random.Generator, odom: NDArray, t: float) -> Moments:
+        """:meth:`predict` over ``dt`` [s] then :meth:`moments` at ``t`` [s] from ``odom`` (A, 3), with no reading between
+        (a step without observations): the same numbers as the two calls. Default: the two calls."""
+        self.predict(state, dt, rng)
+        return self.moments(state, odom, t)
+
     @abstractmethod
     def summary(self, state: Any, odom: NDArray, t: float) -> BeliefSummary:
         """Mean, covariance and effective sample size per neighbour, in the robot frame."""

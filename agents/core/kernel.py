@@ -1,18 +1,21 @@
 """Which implementation of the particle filter's per-particle passes runs: the numpy reference or the compiled kernel.
 
 The compiled kernel (``agents/core/kernel_rs/``, a Rust extension built by ``pip install`` when cargo is there,
-imported as ``agents.core._kernel``) fuses two passes of :class:`~agents.core.particle_belief.ParticleBelief`:
+imported as ``agents.core._kernel``) fuses the per-particle passes of :class:`~agents.core.particle_belief.ParticleBelief`:
 
 - the prediction's Box-Muller transform and move (Eq. 11): one pass over the uniforms instead of eight numpy calls,
   with vectorised float32 ``log``, ``sin`` and ``cos`` (numpy's float32 ``log1p`` is a scalar loop);
-- the moments pass (the weighted mean offset and mean unit vector of every cloud, the inputs of Eq. 6).
+- the moments pass (the weighted mean offset and mean unit vector of every cloud, the inputs of Eq. 6), rotated into
+  the robot's frame in float64 and laid out for the control law in the same call;
+- both in one call for a step without readings (``walk_moments``: a robot's usual step, whose cost at a batch of
+  one is mostly the calls around the arithmetic).
 
 The draws, the weighting and the resampling are the same numpy code on both paths: a run with the kernel uses the
-same random numbers, and differs from the numpy path only by the rounding of those two passes (the kernel is the
+same random numbers, and differs from the numpy path only by the rounding of the float32 passes (the kernel is the
 more accurate of the two: within 4 ulp of the float64 transform, where numpy's ``cos(2 pi u)`` rounds its argument
-first). A run's trajectories then part after some steps, as any change of rounding makes them. On every x86-64 the
-kernel gives the same bits (AVX2 chosen at run time, no FMA contraction, fixed summation order), so distributed
-and in-process runs still agree bit for bit when both use it.
+first; the float64 rotation is numpy's own, bit for bit). A run's trajectories then part after some steps, as any
+change of rounding makes them. On every x86-64 the kernel gives the same bits (AVX2 chosen at run time, no FMA
+contraction, fixed summation order), so distributed and in-process runs still agree bit for bit when both use it.
 
 ``SWARM_KERNEL`` chooses, read when an estimator is made: ``auto`` (the default: the compiled kernel where it was
 built, else numpy), ``numpy`` (the reference: the tables of docs/paper.md were made with it) or ``compiled`` (an error

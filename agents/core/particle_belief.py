@@ -306,22 +306,41 @@ class ParticleBelief(Estimator):
             _joint=(q, qx, qy),
         )
 
-    def predict(self, state: ParticleState, dt: float, rng: np.random.Generator) -> None:
+    def _walk_draws(self, state: ParticleState, dt: float, rng: np.random.Generator) -> tuple[np.float32, NDArray, list] | None:
+        """The prediction's uniforms for a step of ``dt`` [s], drawn into the state's buffer: (scale = -2 sigma^2 as
+        float32 [m^2], the (2, A, K, P) uniforms, their blocks), or None when the step does not move the particles."""
         if dt <= 0 or self.walk_sigma == 0:
-            return
+            return None
         sigma = self.walk_sigma * math.sqrt(dt)
-        scale = np.float32(-2.0 * sigma * sigma)
         walk, blocks = state.blocks().walk()
         rng.random(dtype=np.float32, out=walk)  # the x half, then the y half (as isotropic_gaussian_2d)
+        return np.float32(-2.0 * sigma * sigma), walk, blocks
+
+    def predict(self, state: ParticleState, dt: float, rng: np.random.Generator) -> None:
+        draws = self._walk_draws(state, dt, rng)
+        if draws is None:
+            return
+        scale, walk, blocks = draws
         kern = self._kernel
         if kern is not None:
-            q = state.q
-            _, a, k, p = q.shape
-            kern.walk(q.reshape(2, a, k * p), walk.reshape(2, a, k * p), np.full(a, scale, np.float32))
+            kern.walk(state.q, walk, scale)  # (2, A, K, P): each row's K x P particles are contiguous
             return
         for out, u, phi, rho, q in blocks:  # Box-Muller and the move, block by block while it is in cache
             _box_muller(out, u, phi, rho, scale)
             q += out
+
+    def predict_moments(self, state: ParticleState, dt: float, rng: np.random.Generator, odom: NDArray, t: float) -> Moments:
+        """With the compiled kernel, the walk and the moments pass in one call (the same numbers as the two)."""
+        kern = self._kernel
+        if kern is None or not state.w.size:
+            return super().predict_moments(state, dt, rng, odom, t)
+        odom = np.asarray(odom, np.float64)
+        draws = self._walk_draws(state, dt, rng)
+        if draws is None:
+            r = kern.moments(state.q, state.w, odom)
+        else:
+            r = kern.walk_moments(state.q, draws[1], draws[0], state.w, odom)
+        return Moments.laid_out(r, self.fresh(state, t) & state.initialized)
 
     def predict_rows(self, state: ParticleState, dt: NDArray, rngs: Sequence[np.random.Generator], widths: NDArray) -> None:
         """Row ``i``'s noise: its own generator fills the uniforms of its ``widths[i]`` slots exactly as
@@ -364,8 +383,8 @@ class ParticleBelief(Estimator):
                         rngs[i].random(dtype=np.float32, out=d[j, 0, :w])
                         rngs[i].random(dtype=np.float32, out=d[j, 1, :w])
             if kern is not None:
-                # d's halves as (2, n, K*P) views (no copy: K and P are contiguous); a row with scale 0 is not moved
-                kern.walk(q[:, a0:a1].reshape(2, n, k * p), d.transpose(1, 0, 2, 3).reshape(2, n, k * p), scale[a0:a1, 0, 0])
+                # d's halves as (2, n, K, P) views (no copy; each row's K x P contiguous); a row with scale 0 is not moved
+                kern.walk(q[:, a0:a1], d.transpose(1, 0, 2, 3), scale[a0:a1, 0, 0])
                 continue
             out = noise[:, :n]
             _box_muller_into(d[:, 0], d[:, 1], out, out[0], out[1], r[:n], scale[a0:a1])
@@ -444,16 +463,9 @@ class ParticleBelief(Estimator):
         return idx
 
     def _local_unit(self, state: ParticleState, odom: NDArray) -> NDArray:
-        """Weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K) float32:
-        mean dx, mean dy, mean unit x, mean unit y. Computed by the compiled kernel in one pass, or in numpy block by block
-        of rows (see :data:`BLOCK_PARTICLES`)."""
-        kern = self._kernel
-        if kern is not None and state.w.size:
-            q = state.q
-            _, a, k, p = q.shape
-            o3 = np.ascontiguousarray(odom[:, :2].T, np.float32)[:, :, None]  # (2, A, 1)
-            w = np.ascontiguousarray(state.w).reshape(1, a * k, p)  # (the kernel reads rows of contiguous particles)
-            return kern.local_sums(q.reshape(2, a * k, p), w, o3, k).reshape(4, a, k)
+        """The numpy reference's weighted E[q - o] and E[(q - o)/|q - o|] in the odometry frame, stacked (4, A, K)
+        float32: mean dx, mean dy, mean unit x, mean unit y, computed block by block of rows (see
+        :data:`BLOCK_PARTICLES`)."""
         b = state.blocks()
         o = odom.astype(np.float32)[:, :2].T[:, :, None, None]  # (2, A, 1, 1): the robot's position
         if len(b.local) == 1:
@@ -465,7 +477,12 @@ class ParticleBelief(Estimator):
             out[:, rows] = _local_block(q, w, o[:, rows], work)
         return out
 
-    def moments(self, state: ParticleState, odom: NDArray, t: float) -> Moments:
+    def _rotated(self, state: ParticleState, odom: NDArray) -> NDArray:
+        """(4, A, K) float64 [E px, E sin a, E cos a, E py] in the robot frame: the compiled kernel's one call, or the
+        numpy reference's moments pass and rotation (the same rotation, in the same order: see ``_kernel.moments``)."""
+        kern = self._kernel
+        if kern is not None and state.w.size:
+            return kern.moments(state.q, state.w, odom)
         m = self._local_unit(state, odom).astype(np.float64)
         th = odom[:, 2, None]
         c, s = np.cos(th), np.sin(th)
@@ -474,7 +491,11 @@ class ParticleBelief(Estimator):
         # so that the rendezvous law finds px and sin_a side by side
         r = np.empty(m.shape)
         rotate_pairs_to_local(m, c, s, r[0::2], r[3::-2])  # (px, cos_a) into r[0], r[2]; (py, sin_a) into r[3], r[1]
-        return Moments(px=r[0], py=r[3], cos_a=r[2], sin_a=r[1], valid=self.fresh(state, t) & state.initialized, px_sin_a=r[0:2])
+        return r
+
+    def moments(self, state: ParticleState, odom: NDArray, t: float) -> Moments:
+        r = self._rotated(state, np.asarray(odom, np.float64))
+        return Moments.laid_out(r, self.fresh(state, t) & state.initialized)
 
     def summary(self, state: ParticleState, odom: NDArray, t: float) -> BeliefSummary:
         """Weighted mean and covariance (float64) taken in the odometry frame, then moved into the robot frame:

@@ -8,10 +8,16 @@
 //! reductions keep [`LANES`] partial sums whatever the vector width.
 //!
 //! `log`, `sin` and `cos` are the Cephes single-precision polynomials (about 1 ulp on their ranges), written
-//! here so that they vectorise: the platform's libm calls would not.
+//! here so that they vectorise: the platform's libm calls would not. The one float64 `cos` and `sin` per row (the
+//! robot's heading, in [`moments`]) are the platform's libm's, the functions numpy's float64 `cos` and `sin` call
+//! here, so the rotation gives numpy's bits (a test compares them).
+//!
+//! A robot's own step is a batch of one: its cost is mostly the calls around the arithmetic, so the step without a
+//! reading is one call ([`walk_moments`]) and the moments come back rotated and laid out for the control law.
 
 use numpy::ndarray::{s, Axis};
-use numpy::{PyReadonlyArray1, PyReadonlyArray3, PyReadwriteArray3};
+use numpy::ndarray::{ArrayViewD, ArrayViewMutD};
+use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArrayDyn, PyReadwriteArrayDyn};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -149,43 +155,66 @@ fn has_avx2() -> bool {
     }
 }
 
-fn contiguous_rows<'a>(a: &'a numpy::ndarray::ArrayView1<'a, f32>, what: &str) -> PyResult<&'a [f32]> {
-    a.as_slice().ok_or_else(|| PyValueError::new_err(format!("{what}: rows must be contiguous")))
+/// Row `r` of half `h` of a (2, R, ...) array as one slice (the row's trailing axes must be contiguous).
+fn row<'a>(a: &'a ArrayViewD<'a, f32>, h: usize, r: usize, what: &str) -> PyResult<&'a [f32]> {
+    a.index_axis(Axis(0), h)
+        .index_axis_move(Axis(0), r)
+        .to_slice()
+        .ok_or_else(|| PyValueError::new_err(format!("{what}: each row's particles must be contiguous")))
+}
+
+fn row_mut<'a>(a: ArrayViewMutD<'a, f32>, r: usize, what: &str) -> PyResult<&'a mut [f32]> {
+    a.index_axis_move(Axis(0), r)
+        .into_slice()
+        .ok_or_else(|| PyValueError::new_err(format!("{what}: each row's particles must be contiguous")))
+}
+
+/// The walk's -2 sigma^2 [m^2]: one for every row (a batch stepped over one dt) or one per row.
+#[derive(FromPyObject)]
+enum Scale<'py> {
+    Rows(PyReadonlyArray1<'py, f32>),
+    One(f32),
 }
 
 /// Box-Muller and the move of the prediction (Eq. 11), fused.
 ///
-/// q: (2, R, L) float32 positions [m], changed in place; uniforms: (2, R, L) float32 in [0, 1), u = uniforms[0]
-/// (for the radius) and phi = uniforms[1] (the angle, in turns); scale: (R,) float32, -2 sigma^2 per row [m^2],
-/// a row whose scale is 0 is not moved. The last axis of every array must be contiguous.
+/// q: (2, R, ...) float32 positions [m], changed in place; uniforms: the same shape, float32 in [0, 1),
+/// u = uniforms[0] (for the radius) and phi = uniforms[1] (the angle, in turns); scale: -2 sigma^2 [m^2], a
+/// float32 for every row or (R,) float32 per row; a row whose scale is 0 is not moved. Each row's trailing axes
+/// (its slots and particles, K x P) must be contiguous in every array.
 #[pyfunction]
-fn walk(q: PyReadwriteArray3<'_, f32>, uniforms: PyReadonlyArray3<'_, f32>, scale: PyReadonlyArray1<'_, f32>) -> PyResult<()> {
+fn walk(q: PyReadwriteArrayDyn<'_, f32>, uniforms: PyReadonlyArrayDyn<'_, f32>, scale: Scale<'_>) -> PyResult<()> {
     let mut q = q;
-    let mut q = q.as_array_mut();
-    let uni = uniforms.as_array();
-    let scale = scale.as_array();
-    let (two, rows, len) = q.dim();
-    if two != 2 || uni.dim() != (2, rows, len) || scale.len() != rows {
+    walk_views(q.as_array_mut(), uniforms.as_array(), &scale)
+}
+
+fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &Scale<'_>) -> PyResult<()> {
+    let shape = q.shape().to_vec();
+    let rows = if shape.len() >= 2 { shape[1] } else { 0 };
+    let scales: Vec<f32> = match scale {
+        Scale::One(s) => vec![*s; rows],
+        Scale::Rows(a) => a.as_array().to_vec(),
+    };
+    if shape.len() < 2 || shape[0] != 2 || uni.shape() != shape.as_slice() || scales.len() != rows {
         return Err(PyValueError::new_err(format!(
-            "walk: q {:?}, uniforms {:?}, scale {:?}: expected (2, R, L), (2, R, L), (R,)",
-            q.shape(),
+            "walk: q {:?}, uniforms {:?}, scale of {} rows: expected (2, R, ...), the same, and R",
+            shape,
             uni.shape(),
-            scale.shape()
+            scales.len()
         )));
     }
     let avx2 = has_avx2();
     let (mut qx, mut qy) = q.view_mut().split_at(Axis(0), 1);
-    for r in 0..rows {
-        let s = scale[r];
+    for (r, &s) in scales.iter().enumerate() {
         if s == 0.0 {
             continue;
         }
-        let mut xr = qx.slice_mut(s![0, r, ..]);
-        let mut yr = qy.slice_mut(s![0, r, ..]);
-        let (ur, pr) = (uni.slice(s![0, r, ..]), uni.slice(s![1, r, ..]));
-        let (u, phi) = (contiguous_rows(&ur, "uniforms")?, contiguous_rows(&pr, "uniforms")?);
-        let x = xr.as_slice_mut().ok_or_else(|| PyValueError::new_err("q: rows must be contiguous"))?;
-        let y = yr.as_slice_mut().ok_or_else(|| PyValueError::new_err("q: rows must be contiguous"))?;
+        let x = row_mut(qx.view_mut().index_axis_move(Axis(0), 0), r, "q")?;
+        let y = row_mut(qy.view_mut().index_axis_move(Axis(0), 0), r, "q")?;
+        let (u, phi) = (row(&uni, 0, r, "uniforms")?, row(&uni, 1, r, "uniforms")?);
+        if u.len() != x.len() || phi.len() != x.len() || y.len() != x.len() {
+            return Err(PyValueError::new_err("walk: rows of different lengths"));
+        }
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         if avx2 {
             unsafe { walk_row_avx2(x, y, u, phi, s) };
@@ -196,51 +225,81 @@ fn walk(q: PyReadwriteArray3<'_, f32>, uniforms: PyReadonlyArray3<'_, f32>, scal
     Ok(())
 }
 
-/// The moments pass: per cloud (row r, slot k) the four weighted sums of [`local_cloud`].
+/// The moments the control laws need (Eq. 6 / 14), per cloud (row r, slot k): the four weighted float32 sums of
+/// [`local_cloud`] about the robot's odometry position, then in float64 rotated into the robot's frame by R(-theta)
+/// with the products and sums of `agents.core.geometry.rotate_pairs_to_local` (the numpy reference's, in its order).
 ///
-/// q: (2, R*K, P) float32 positions in the odometry frame [m] (rows and slots flattened); w: (R*K, P) float32
-/// weights as (1, R*K, P); origin: (2, R) float32 the robot's odometry position per row [m]; slots: K.
-/// Returns (4, R*K) float32: sum w dx, sum w dy, sum w ux, sum w uy.
+/// q: (2, R, K, P) float32 positions in the odometry frame [m]; w: (R, K, P) float32 weights; odom: (R, 3) float64
+/// poses [m, m, rad] (the position rounded to float32, as the reference does). The last axis must be contiguous.
+/// Returns (4, R, K) float64 laid out [E px, E sin a, E cos a, E py] (px and sin a side by side, for the rendezvous
+/// law's one masked sum).
 #[pyfunction]
-fn local_sums<'py>(
+fn moments<'py>(
     py: Python<'py>,
-    q: PyReadonlyArray3<'py, f32>,
-    w: PyReadonlyArray3<'py, f32>,
-    origin: PyReadonlyArray3<'py, f32>,
-    slots: usize,
-) -> PyResult<Bound<'py, numpy::PyArray2<f32>>> {
-    let q = q.as_array();
-    let w = w.as_array();
-    let o = origin.as_array();
-    let (two, clouds, p) = q.dim();
-    let rows = if slots == 0 { 0 } else { clouds / slots };
-    if two != 2 || w.dim() != (1, clouds, p) || slots == 0 || rows * slots != clouds || o.dim() != (2, rows, 1) {
+    q: PyReadonlyArrayDyn<'py, f32>,
+    w: PyReadonlyArrayDyn<'py, f32>,
+    odom: PyReadonlyArray2<'py, f64>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let out = rotated_sums(q.as_array(), w.as_array(), odom.as_array())?;
+    Ok(numpy::PyArray3::from_owned_array(py, out))
+}
+
+/// [`moments`] on views: (4, R, K) float64.
+fn rotated_sums(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarray::ArrayView2<'_, f64>) -> PyResult<numpy::ndarray::Array3<f64>> {
+    let (qs, ws) = (q.shape(), w.shape());
+    if qs.len() != 4 || qs[0] != 2 || ws != &qs[1..] || o.dim() != (qs[1], 3) {
         return Err(PyValueError::new_err(format!(
-            "local_sums: q {:?}, w {:?}, origin {:?}, slots {slots}: expected (2, R*K, P), (1, R*K, P), (2, R, 1)",
-            q.shape(),
-            w.shape(),
+            "moments: q {:?}, w {:?}, odom {:?}: expected (2, R, K, P), (R, K, P), (R, 3)",
+            qs,
+            ws,
             o.shape()
         )));
     }
+    let (rows, slots) = (qs[1], qs[2]);
     let avx2 = has_avx2();
-    let mut out = numpy::ndarray::Array2::<f32>::zeros((4, clouds));
-    for c in 0..clouds {
-        let r = c / slots;
-        let (xr, yr, wr) = (q.slice(s![0, c, ..]), q.slice(s![1, c, ..]), w.slice(s![0, c, ..]));
-        let (x, y, wv) = (contiguous_rows(&xr, "q")?, contiguous_rows(&yr, "q")?, contiguous_rows(&wr, "w")?);
-        let (ox, oy) = (o[[0, r, 0]], o[[1, r, 0]]);
-        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        let m = if avx2 { unsafe { local_cloud_avx2(x, y, wv, ox, oy) } } else { local_cloud(x, y, wv, ox, oy) };
-        #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
-        let m = {
-            let _ = avx2;
-            local_cloud(x, y, wv, ox, oy)
-        };
-        for k in 0..4 {
-            out[[k, c]] = m[k];
+    let mut out = numpy::ndarray::Array3::<f64>::zeros((4, rows, slots));
+    let (qx, qy) = (q.index_axis(Axis(0), 0), q.index_axis(Axis(0), 1));
+    for r in 0..rows {
+        let (ox, oy, th) = (o[[r, 0]] as f32, o[[r, 1]] as f32, o[[r, 2]]);
+        let (c, s) = (th.cos(), th.sin());
+        for k in 0..slots {
+            let (xv, yv, wv) = (qx.slice(s![r, k, ..]), qy.slice(s![r, k, ..]), w.slice(s![r, k, ..]));
+            let (x, y, wc) = match (xv.as_slice(), yv.as_slice(), wv.as_slice()) {
+                (Some(x), Some(y), Some(wc)) => (x, y, wc),
+                _ => return Err(PyValueError::new_err("moments: each cloud's particles must be contiguous")),
+            };
+            #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+            let m = if avx2 { unsafe { local_cloud_avx2(x, y, wc, ox, oy) } } else { local_cloud(x, y, wc, ox, oy) };
+            #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+            let m = {
+                let _ = avx2;
+                local_cloud(x, y, wc, ox, oy)
+            };
+            let (dx, dy, ux, uy) = (m[0] as f64, m[1] as f64, m[2] as f64, m[3] as f64);
+            out[[0, r, k]] = c * dx + s * dy; // E px
+            out[[1, r, k]] = c * uy - s * ux; // E sin a
+            out[[2, r, k]] = c * ux + s * uy; // E cos a
+            out[[3, r, k]] = c * dy - s * dx; // E py
         }
     }
-    Ok(numpy::PyArray2::from_owned_array(py, out))
+    Ok(out)
+}
+
+/// [`walk`] then [`moments`] in one call (a step without readings: nothing happens between the two), with the same
+/// numbers as the two calls.
+#[pyfunction]
+fn walk_moments<'py>(
+    py: Python<'py>,
+    q: PyReadwriteArrayDyn<'py, f32>,
+    uniforms: PyReadonlyArrayDyn<'py, f32>,
+    scale: Scale<'py>,
+    w: PyReadonlyArrayDyn<'py, f32>,
+    odom: PyReadonlyArray2<'py, f64>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let mut q = q;
+    walk_views(q.as_array_mut(), uniforms.as_array(), &scale)?;
+    let out = rotated_sums(q.as_array(), w.as_array(), odom.as_array())?;
+    Ok(numpy::PyArray3::from_owned_array(py, out))
 }
 
 /// The instruction set the kernel runs with here ("avx2" or "baseline"), for the benchmark's machine line.
@@ -262,7 +321,8 @@ fn use_baseline(on: bool) {
 #[pymodule]
 fn _kernel(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(walk, m)?)?;
-    m.add_function(wrap_pyfunction!(local_sums, m)?)?;
+    m.add_function(wrap_pyfunction!(moments, m)?)?;
+    m.add_function(wrap_pyfunction!(walk_moments, m)?)?;
     m.add_function(wrap_pyfunction!(isa, m)?)?;
     m.add_function(wrap_pyfunction!(use_baseline, m)?)?;
     Ok(())
