@@ -20,7 +20,7 @@ from schemas.messages import Odometry, Twist
 from services.config.runtime import free_tcp_port
 from services.config.settings import convert
 from services.config.zenoh_config import ZenohOptions, make_config
-from services.real.drive import DriveModel, DriveSettings
+from services.real.drive import CommandClock, DriveModel, DriveSettings
 from services.real.fakes.khepera import FakeKhepera, FakeKheperaSettings
 from services.real.gateways.khepera import Gateway, GatewaySettings, stop_wheels
 from services.real.protocols.khepera import UNITS_PER_MMS, twist_to_wheels
@@ -89,6 +89,29 @@ def test_a_non_finite_twist_is_refused_and_changes_nothing() -> None:
 
 
 @pytest.mark.realtime
+def test_the_command_clock_sends_on_arrival_and_every_period_never_two_within_min_period() -> None:
+    """The rule both gateways drive by (sans-IO): a twist goes out when it arrives, the period's command every
+    period, and no two commands closer than min_period, the period's own included."""
+    c = CommandClock(period=0.05, min_period=0.01, next_at=0.05)
+    assert c.action(0.0, arrived=False) == ("idle", 0.05)
+    assert c.action(0.0, arrived=True) == ("arrival", 0.0)
+    c.sent(0.0)
+    kind, wait = c.action(0.004, arrived=True)  # a second twist 4 ms later waits for min_period
+    assert kind == "hold" and wait == pytest.approx(0.006)
+    assert c.action(0.01, arrived=True) == ("arrival", 0.0)
+    c.sent(0.045)  # a command just before the period: the period's command waits for min_period too
+    kind, wait = c.action(0.05, arrived=False)
+    assert kind == "idle" and wait == pytest.approx(0.005)
+    assert c.action(0.055, arrived=False) == ("period", 0.0)
+    assert c.period_begins(0.055) is False and c.next_at == pytest.approx(0.10)
+    c.sent(0.055)
+    # more than a period late: counted, and the periods start again from now (no burst to catch up)
+    assert c.action(0.30, arrived=True) == ("period", 0.0)
+    assert c.period_begins(0.30) is True and c.next_at == pytest.approx(0.35)
+    with pytest.raises(ValueError, match="min_period"):
+        CommandClock(period=0.05, min_period=0.1, next_at=0.0)
+
+
 def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # type: ignore[no-untyped-def]
     gw_session, test_session, _ = bus
     port = free_tcp_port()

@@ -17,6 +17,9 @@ ros2_control's controllers hold the safety rules once and a robot's driver only 
   link, or reconnects (a robot that kept its last speeds while the link was down is stopped before
   anything else), and the ramp starts again from zero.
 
+:class:`CommandClock` says when a gateway's next command goes out (on a twist's arrival, at most one per
+``min_period``, and every period), the same rule for every gateway.
+
 :class:`Odometer` turns wheel travel into the robot's ``Odometry`` fields (measured u and omega over the
 period, the dead-reckoned pose) through :func:`agents.core.kinematics.odometry_step`.
 """
@@ -104,6 +107,49 @@ class DriveModel:
         self.wheels = (float(wheels[0]), float(wheels[1]))
         self._issued = now
         return self.wheels
+
+
+@dataclass
+class CommandClock:
+    """When a gateway sends its next command: as soon as a twist arrives, and every ``period`` [s] whether one did or
+    not (the deadman is looked at then); never two commands closer than ``min_period`` [s] (a twist that arrives
+    sooner waits for it, and so does the period's command: a burst is thinned to its latest twist, never queued).
+
+    next_at: the next period's instant; times on the caller's monotonic clock [s]. :meth:`action` is the decision,
+    :meth:`sent` and :meth:`period_begins` what the caller reports back."""
+
+    period: float
+    min_period: float
+    next_at: float
+    last: float = -math.inf  # when the last command went out
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period) and self.period > 0 and 0 <= self.min_period <= self.period):
+            raise ValueError(f"the command period must be > 0 s and min_period in [0, period], got {self.period!r}, {self.min_period!r}")
+
+    def action(self, now: float, arrived: bool) -> tuple[str, float]:
+        """("period", 0): the period's command is due; ("arrival", 0): send the twist that arrived; ("hold", s): a twist
+        waits s seconds for ``min_period``; ("idle", s): nothing to send for s seconds (wake on a twist's arrival)."""
+        free = self.last + self.min_period
+        due = max(self.next_at, free)
+        if now >= due:
+            return "period", 0.0
+        if arrived:
+            return ("arrival", 0.0) if now >= free else ("hold", free - now)
+        return "idle", due - now
+
+    def sent(self, at: float) -> None:
+        """A command went out at ``at``."""
+        self.last = at
+
+    def period_begins(self, now: float) -> bool:
+        """The period's command is being sent: the next period is set; True when this one came more than a period late
+        (then the periods start again from now: no burst of commands to catch up)."""
+        late = now - self.next_at > self.period
+        if late:
+            self.next_at = now
+        self.next_at += self.period
+        return late
 
 
 @dataclass

@@ -31,10 +31,11 @@ from typing import Annotated, Literal
 import msgspec
 import zenoh
 
-from schemas.codec import CODECS, Publication, Rejections
+from schemas.codec import Publication
 from schemas.keys import Keys
 from services.config.settings import Endpoint, Name, Seconds
-from services.real.drive import DriveModel, DriveSettings, Odometer
+from services.real.drive import CommandClock, DriveModel, DriveSettings, Odometer
+from services.real.gateways.commands import Commands
 from services.real.gateways.rab_board import Board, BoardSettings
 from services.real.links.tcp import Connection, Link, LinkClosed
 from services.real.protocols.khepera import METRES_PER_TICK, UNITS_PER_MMS, Reply, ReplyParser, encoder_delta, read_encoders, set_speeds
@@ -183,24 +184,13 @@ class Gateway:
         self.session = session
         self.s = s
         self.keys = Keys(s.swarm)
-        self.rejections = Rejections()
         self.stats = {k: 0 for k in COUNTERS}
-        self.drive = DriveModel(s, 1.0 / s.odom_rate)
+        self.commands = Commands(DriveModel(s, 1.0 / s.odom_rate), s.robot)
         self.odometer = Odometer(s.axle)
         self.malformed = 0
-        self._lock = threading.Lock()
-        self._arrived = threading.Event()  # a twist the drive model took since the last command
         self._late_noted = -float("inf")
         self.board: Board | None = None
         self.link: Link | None = None
-
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=self.s.robot)
-        if twist is not None:
-            with self._lock:
-                taken = self.drive.twist(twist.u, twist.omega, time.monotonic())
-            if taken:
-                self._arrived.set()  # the drive loop sends it; the serial line is the loop's alone
 
     def _units(self, wheels: tuple[float, float]) -> tuple[int, int]:
         return wheel_units(self.s, wheels)
@@ -209,9 +199,7 @@ class Gateway:
         """Every counter: the gateway's, its link's, its drive model's (twists, deadman stops, limited commands, ...),
         the replies the parser refused, the twists refused (bad payloads and non-finite values), and the board's."""
         link = self.link.stats if self.link is not None else {"reconnects": 0, "links_lost": 0}
-        with self._lock:
-            drive = dict(self.drive.stats)
-        out = {**self.stats, **link, **drive, "malformed_replies": self.malformed, "rejected_twists": self.rejections.total + drive["rejected_twists"]}
+        out = {**self.stats, **link, **self.commands.counters(), "malformed_replies": self.malformed}
         return out | (self.board.counters() if self.board is not None else {})
 
     def run(self, stop: threading.Event) -> dict[str, int]:
@@ -221,7 +209,7 @@ class Gateway:
         with ExitStack() as stack:
             odom_pub = stack.enter_context(self.session.declare_publisher(self.keys.odom(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
             odom = Publication("odom", odom_pub.put)
-            stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self._on_cmd))
+            stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self.commands.on_sample))  # the loop sends; the line is its alone
             stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.s.robot, "gateway")))
             if self.s.rab is not None:
                 obs_pub = stack.enter_context(self.session.declare_publisher(self.keys.obs(self.s.robot), congestion_control=zenoh.CongestionControl.BLOCK))
@@ -243,26 +231,20 @@ class Gateway:
             self._drive(link, odom, stop)
         finally:
             self.malformed += sum(v for k, v in link.parser.stats.items() if k != "replies")
-            with self._lock:
-                zero = self._units(self.drive.stop(time.monotonic()))
+            zero = self._units(self.commands.stop())
             try:
                 conn.send(set_speeds(*zero))  # whatever ended the loop, the wheels stop
             except OSError:
                 pass
 
-    def _arrival_command(self, link: KheperaLink) -> float:
-        """Send the wheel speeds for the twist that just arrived; returns when the D was sent [monotonic s]."""
-        self._arrived.clear()
-        with self._lock:
-            wheels = self.drive.command(time.monotonic())
-        sent = time.monotonic()
+    def _send_speeds(self, link: KheperaLink, wheels: tuple[float, float]) -> bool:
+        """``D`` with these wheel speeds; True when the robot answered it (counted either way)."""
         if link.ask(set_speeds(*self._units(wheels)), "d") is None:
             self.stats["missing_replies"] += 1
             self._note_late(link, "D")
-        else:
-            self.stats["speed_commands"] += 1
-            self.stats["arrival_commands"] += 1
-        return sent
+            return False
+        self.stats["speed_commands"] += 1
+        return True
 
     def _note_late(self, link: KheperaLink, what: str) -> None:
         now = time.monotonic()
@@ -277,9 +259,7 @@ class Gateway:
     def _drive(self, link: KheperaLink, odom: Publication, stop: threading.Event) -> None:
         period = 1.0 / self.s.odom_rate
         # a robot keeps its last speeds while its line is down: stopped before anything else
-        with self._lock:
-            zero = self._units(self.drive.stop(time.monotonic()))
-        if link.ask(set_speeds(*zero), "d") is None:
+        if link.ask(set_speeds(*self._units(self.commands.stop())), "d") is None:
             self.stats["missing_replies"] += 1
         # the first encoder read waits long enough to tell a slow robot from a dead one, and is answered in time or not at all
         first = link.ask(read_encoders(), "r", timeout=MAX_REPLY_TIMEOUT)
@@ -289,35 +269,27 @@ class Gateway:
             raise LinkClosed("no timely reply to the first encoder read")
         ticks = first.values
         t_read = time.monotonic()
-        next_at = t_read + period
-        last_d = time.monotonic()  # when the last D was sent: commands at least min_period apart
-        gap = self.s.min_period
+        clock = CommandClock(period, self.s.min_period, t_read + period, last=time.monotonic())
+        arrived = self.commands.arrived
         while not stop.is_set():
             now = time.monotonic()
-            due = max(next_at, last_d + gap)
-            if now < due:
-                if self._arrived.is_set():
-                    if now >= last_d + gap:
-                        last_d = self._arrival_command(link)
-                        continue
-                    stop.wait(min(last_d + gap, due) - now)  # a twist is pending: held by min_period
-                else:
-                    self._arrived.wait(min(due - now, WAKE_SLICE))
+            action, wait = clock.action(now, arrived.is_set())
+            if action == "hold":
+                stop.wait(wait)  # a twist waits for min_period
                 continue
-            if now - next_at > period:
+            if action == "idle":
+                arrived.wait(min(wait, WAKE_SLICE))
+                continue
+            wheels = self.commands.command()
+            clock.sent(time.monotonic())
+            if action == "arrival":
+                if self._send_speeds(link, wheels):
+                    self.stats["arrival_commands"] += 1
+                continue
+            if clock.period_begins(now):
                 self.stats["late_periods"] += 1
-                next_at = now  # far behind: no burst of commands to catch up
-            next_at += period
             self.stats["periods"] += 1
-            self._arrived.clear()  # the period's D sends the latest twist
-            with self._lock:
-                wheels = self.drive.command(time.monotonic())
-            last_d = time.monotonic()
-            if link.ask(set_speeds(*self._units(wheels)), "d") is None:
-                self.stats["missing_replies"] += 1
-                self._note_late(link, "D")
-            else:
-                self.stats["speed_commands"] += 1
+            self._send_speeds(link, wheels)
             reply = link.ask(read_encoders(), "r")
             if reply is None:
                 self.stats["missing_replies"] += 1

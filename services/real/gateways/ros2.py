@@ -6,9 +6,10 @@ A gateway is a protocol, a link and the drive model, as the Khepera III's: the R
 and every command from the one :class:`~services.real.drive.DriveModel`. A ROS 2 base takes a twist, not
 wheel speeds, so the drive model's wheel command (deadman, per-wheel velocity limit with the curvature
 kept, acceleration limit on the command's own clock) goes out as the twist of those wheels:
-``u = (l + r) / 2``, ``omega = (r - l) / axle``. A twist is sent as it arrives (at most one per
-``min_period``); every ``1 / rate`` seconds, twists or none, the drive model's command is sent again (the
-deadman is looked at there: a lost agent's robot gets zero within a period of ``cmd_timeout``). Zero on every
+``u = (l + r) / 2``, ``omega = (r - l) / axle``. A twist is sent as it arrives; every ``1 / rate`` seconds,
+twists or none, the drive model's command is sent again (the deadman is looked at there: a lost agent's robot
+gets zero within a period of ``cmd_timeout``); never two commands closer than ``min_period`` (the
+:class:`~services.real.drive.CommandClock`, the Khepera III gateway's rule). Zero on every
 exit it can catch; :func:`stop_robot` is the launcher's last resort for a gateway that died without one.
 
 The robot's ``nav_msgs/Odometry`` becomes our ``Odometry``: the measured body twist and the pose in its
@@ -28,10 +29,11 @@ from typing import Annotated, Literal
 import msgspec
 import zenoh
 
-from schemas.codec import CODECS, Publication, Rejections
+from schemas.codec import Publication, Rejections
 from schemas.keys import Keys
 from services.config.settings import Name, Seconds
-from services.real.drive import DriveModel, DriveSettings
+from services.real.drive import CommandClock, DriveModel, DriveSettings
+from services.real.gateways.commands import Commands
 from services.real.links.ros2 import RosNode, RosPublisher
 from services.real.protocols.ros2 import ODOMETRY, TWIST, TWIST_STAMPED, CdrError, Transport, decode_odometry, encode_twist, qualify
 
@@ -109,27 +111,14 @@ class Ros2Gateway:
         self.session = session
         self.s = s
         self.keys = Keys(s.swarm)
-        self.rejections = Rejections()
         self.stats = {k: 0 for k in COUNTERS}
-        self.drive = DriveModel(s, 1.0 / s.rate)
-        self._lock = threading.Lock()
-        self._arrived = threading.Event()
+        self.commands = Commands(DriveModel(s, 1.0 / s.rate), s.robot)
         self._odom: Publication | None = None
-        self._malformed = Rejections(logger=log)  # the robot's CDR refused (not the twists': those are self.rejections)
+        self._malformed = Rejections(logger=log)  # the robot's CDR refused (not the twists': those are self.commands.rejections)
 
     def counters(self) -> dict[str, int]:
         """The gateway's counters, its drive model's, and the twists refused (bad payloads and non-finite values)."""
-        with self._lock:
-            drive = dict(self.drive.stats)
-        return {**self.stats, **drive, "rejected_twists": self.rejections.total + drive["rejected_twists"]}
-
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        twist = CODECS["cmd_vel"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections, robot=self.s.robot)
-        if twist is not None:
-            with self._lock:
-                taken = self.drive.twist(twist.u, twist.omega, time.monotonic())
-            if taken:
-                self._arrived.set()
+        return {**self.stats, **self.commands.counters()}
 
     def _on_odom(self, payload: bytes, key: str) -> None:
         try:
@@ -161,14 +150,12 @@ class Ros2Gateway:
             node = RosNode(self.session, stack, self.s.transport, self.s.domain, self.s.namespace or f"/{self.s.robot}", f"swarm_gateway_{self.s.robot.replace('-', '_')}")
             twist_pub = node.publisher(cmd_topic, self.s.twist_type)
             node.subscription(odom_topic, ODOMETRY, self._on_odom)
-            stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self._on_cmd))
+            stack.enter_context(self.session.declare_subscriber(self.keys.cmd_vel(self.s.robot), self.commands.on_sample))
             stack.enter_context(self.session.liveliness().declare_token(self.keys.alive(self.s.robot, "gateway")))
             try:
                 self._drive(twist_pub, stop)
             finally:
-                with self._lock:
-                    zero = self.drive.stop(time.monotonic())
-                self._send(twist_pub, zero)  # whatever ended the loop, the robot is told to stop
+                self._send(twist_pub, self.commands.stop())  # whatever ended the loop, the robot is told to stop
             self._odom = None
         counters = self.counters()
         log.info("%s: ros2 gateway final: %s", self.s.robot, counters)
@@ -176,43 +163,32 @@ class Ros2Gateway:
 
     def _drive(self, pub: RosPublisher, stop: threading.Event) -> None:
         period = 1.0 / self.s.rate
-        with self._lock:
-            zero = self.drive.stop(time.monotonic())
-        self._send(pub, zero)  # a robot may still have an old command: zero first (sent outside the lock, as every command)
-        next_at = time.monotonic() + period
-        last_cmd = -float("inf")
+        self._send(pub, self.commands.stop())  # a robot may still have an old command: zero first (sent outside the lock, as every command)
+        clock = CommandClock(period, self.s.min_period, time.monotonic() + period)
         status_at = time.monotonic() + self.s.status_every
+        arrived = self.commands.arrived
         while not stop.is_set():
             now = time.monotonic()
             if now >= status_at:
                 status_at = now + self.s.status_every
                 log.info("%s: ros2 gateway status: %s", self.s.robot, self.counters())
-            if now < next_at:
-                if self._arrived.is_set():
-                    if now >= last_cmd + self.s.min_period:
-                        last_cmd = self._command(pub)
-                        self.stats["arrival_commands"] += 1
-                        continue
-                    stop.wait(min(last_cmd + self.s.min_period, next_at) - now)  # held by min_period
-                else:
-                    self._arrived.wait(min(next_at - now, WAKE_SLICE))
+            action, wait = clock.action(now, arrived.is_set())
+            if action == "hold":
+                stop.wait(wait)  # a twist waits for min_period
                 continue
-            if now - next_at > period:
-                self.stats["late_periods"] += 1
-                next_at = now
-            next_at += period
-            self.stats["periods"] += 1
-            last_cmd = self._command(pub)
-
-    def _command(self, pub: RosPublisher) -> float:
-        """The drive model's command now, sent (the latest twist with it: the arrival flag is cleared); when [monotonic s]."""
-        self._arrived.clear()
-        with self._lock:
-            wheels = self.drive.command(time.monotonic())
-        at = time.monotonic()
-        self._send(pub, wheels)
-        self.stats["twist_commands"] += 1
-        return at
+            if action == "idle":
+                arrived.wait(min(wait, WAKE_SLICE))
+                continue
+            if action == "arrival":
+                self.stats["arrival_commands"] += 1
+            else:
+                if clock.period_begins(now):
+                    self.stats["late_periods"] += 1
+                self.stats["periods"] += 1
+            wheels = self.commands.command()
+            clock.sent(time.monotonic())
+            self._send(pub, wheels)
+            self.stats["twist_commands"] += 1
 
 
 def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3, timeout: float = 2.0) -> bool:
