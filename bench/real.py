@@ -321,10 +321,13 @@ class StampedGateway(Gateway):
     def __init__(self, session: zenoh.Session, s: GatewaySettings) -> None:
         super().__init__(session, s)
         self.arrived: list[float] = []
+        take = self.commands.on_sample  # the callback run() subscribes with
 
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        self.arrived.append(time.perf_counter())
-        super()._on_cmd(sample)
+        def stamped(sample: zenoh.Sample) -> None:
+            self.arrived.append(time.perf_counter())
+            take(sample)
+
+        self.commands.on_sample = stamped  # type: ignore[method-assign]
 
 
 def gateway_latency(dev: zenoh.Session, bench: zenoh.Session, rate: float, twists: int) -> dict:
