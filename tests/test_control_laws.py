@@ -77,3 +77,18 @@ def test_rendezvous_ignores_a_stale_joint_pair() -> None:
         assert laid.joint() is None
         u, _ = rendezvous(laid, Gains())
         np.testing.assert_allclose(u, Gains().k_u * np.where(valid, 2.0 * r[0], 0).sum(-1))
+    # a pair given anew (dataclasses.replace) is checked again; copies and pickles drop it (their px and px_sin_a
+    # are separate arrays): the law then sums the moments' own arrays
+    import copy
+    import dataclasses
+    import pickle
+
+    laid = Moments.laid_out(r.copy(), valid)
+    assert dataclasses.replace(laid, px_sin_a=np.zeros_like(r[0:2])).joint() is None
+    assert dataclasses.replace(laid).joint() is not None
+    for make in (copy.copy, copy.deepcopy, lambda m: pickle.loads(pickle.dumps(m))):
+        twin = make(Moments.laid_out(r.copy(), valid))
+        assert twin.joint() is None
+        twin.px[...] = 0.0  # in place: a stale pair would still sum the old values
+        u, _ = rendezvous(twin, Gains())
+        assert not u.any()

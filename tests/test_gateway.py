@@ -85,10 +85,6 @@ def test_a_non_finite_twist_is_refused_and_changes_nothing() -> None:
     assert d.command(0.02) == pytest.approx((0.1, 0.1)) and d.stats["rejected_twists"] == 2
 
 
-# ------------------------------------------------------------------ the gateway in this process
-
-
-@pytest.mark.realtime
 def test_the_command_clock_sends_on_arrival_and_every_period_never_two_within_min_period() -> None:
     """The rule both gateways drive by (sans-IO): a twist goes out when it arrives, the period's command every
     period, and no two commands closer than min_period, the period's own included."""
@@ -112,6 +108,10 @@ def test_the_command_clock_sends_on_arrival_and_every_period_never_two_within_mi
         CommandClock(period=0.05, min_period=0.1, next_at=0.0)
 
 
+# ------------------------------------------------------------------ the gateway in this process
+
+
+@pytest.mark.realtime
 def test_gateway_drives_stops_reads_encoders_and_reconnects(bus) -> None:  # type: ignore[no-untyped-def]
     gw_session, test_session, _ = bus
     port = free_tcp_port()

@@ -117,6 +117,20 @@ def test_the_kernel_refuses_arrays_of_the_wrong_shape_or_layout() -> None:
         k.walk(q, np.zeros_like(q), np.zeros(3, np.float32))  # a scale per row, for 3 rows of 2
     with pytest.raises(ValueError, match="contiguous"):
         k.walk(np.zeros((2, 2, 3, 16), np.float32)[..., ::2], np.zeros_like(q), np.float32(-0.1))
+    # a refused call changes nothing: walk_moments checks the moments' arguments (shapes, contiguous clouds) before it walks
+    uni = np.random.default_rng(0).random(q.shape, dtype=np.float32)
+    for bad_w, bad_odom in ((w[:1], np.zeros((2, 3))), (w, np.zeros((3, 3))), (np.asfortranarray(w), np.zeros((2, 3)))):
+        before = q.copy()
+        with pytest.raises(ValueError):
+            k.walk_moments(q, uni, np.float32(-0.1), bad_w, bad_odom)
+        assert q.tobytes() == before.tobytes()
+    # not borrowable: a read-only q, or the same array as q and w: ValueError, not rust-numpy's panic
+    ro = q.copy()
+    ro.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        k.walk(ro, uni, np.float32(-0.1))
+    with pytest.raises(ValueError, match="passed twice"):
+        k.walk_moments(q, uni, np.float32(-0.1), q[0], np.zeros((2, 3)))
 
 
 def test_the_avx2_and_the_baseline_code_give_the_same_bits() -> None:

@@ -246,13 +246,16 @@ class AgentCore:
             check_finite_observation(obs.z)
         if per_row:
             return self._step_rows(t, odom, obs, rng, want_belief, stepping)  # type: ignore[arg-type]
-        t_last, self.t_last = self.t_last, t
-        self.t_rows[:] = t
+        t_last = self.t_last
         if t_last is not None and not len(obs):  # no reading: the prediction and the moments in one (a robot's usual step)
             m = self.estimator.predict_moments(self.state, t - t_last, rng, odom, t)  # type: ignore[arg-type]
+            self.t_last = t
+            self.t_rows[:] = t
         else:
             if t_last is not None:
                 self.estimator.predict(self.state, t - t_last, rng)  # type: ignore[arg-type]
+            self.t_last = t
+            self.t_rows[:] = t
             self.estimator.update(self.state, obs, odom, t, rng)
             m = self.estimator.moments(self.state, odom, t)
         m.valid &= self.slot_valid

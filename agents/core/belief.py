@@ -49,8 +49,9 @@ class Moments:
 
     px_sin_a: optionally a (2, A, K) array whose halves are ``px`` and ``sin_a`` (the rendezvous law then masks and
     sums both in one numpy call each: the same numbers); checked once here, and dropped if its halves are not
-    exactly those elements. :meth:`joint` gives it only while ``px`` and ``sin_a`` are still the arrays it was
-    checked against (rebinding either, to a re-sliced or replaced array, turns it off).
+    exactly those elements. :meth:`joint` gives it only while ``px``, ``sin_a`` and it are still the arrays that
+    were checked (rebinding any of them, e.g. to a re-sliced or replaced array, turns it off; a copy or a pickle
+    of the moments drops it).
     """
 
     px: NDArray
@@ -59,15 +60,15 @@ class Moments:
     sin_a: NDArray
     valid: NDArray[np.bool_]
     px_sin_a: NDArray | None = field(default=None, repr=False, compare=False)
-    # (px, sin_a) as px_sin_a's halves were found to be: an identity test per use instead of comparing the elements'
+    # (px, sin_a, px_sin_a) as they were checked: an identity test per use instead of comparing the elements'
     # addresses again (ndarray.ctypes costs about 2 us, as much as the law's sums for one robot)
-    _halves: tuple[NDArray, NDArray] | tuple[()] = field(default=(), repr=False, compare=False)
+    _checked: tuple[NDArray, NDArray, NDArray] | tuple[()] = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         both = self.px_sin_a
-        if both is not None and not self._halves:
+        if both is not None:
             if same_elements(both[0], self.px) and same_elements(both[1], self.sin_a):
-                self._halves = (self.px, self.sin_a)
+                self._checked = (self.px, self.sin_a, both)
             else:
                 self.px_sin_a = None
 
@@ -75,13 +76,19 @@ class Moments:
     def laid_out(cls, r: NDArray, valid: NDArray[np.bool_]) -> "Moments":
         """Moments from one (4, A, K) array laid out [px, sin_a, cos_a, py] (px and sin_a side by side, by
         construction: no check needed)."""
-        px, sin_a = r[0], r[1]
-        return cls(px=px, py=r[3], cos_a=r[2], sin_a=sin_a, valid=valid, px_sin_a=r[0:2], _halves=(px, sin_a))
+        m = cls(px=r[0], py=r[3], cos_a=r[2], sin_a=r[1], valid=valid)
+        both = r[0:2]
+        m.px_sin_a, m._checked = both, (m.px, m.sin_a, both)
+        return m
 
     def joint(self) -> NDArray | None:
-        """``px_sin_a`` while ``px`` and ``sin_a`` are still its halves, else None."""
-        h = self._halves
-        return self.px_sin_a if h and h[0] is self.px and h[1] is self.sin_a else None
+        """``px_sin_a`` while it, ``px`` and ``sin_a`` are still the arrays that were checked, else None."""
+        c = self._checked
+        return self.px_sin_a if c and c[0] is self.px and c[1] is self.sin_a and c[2] is self.px_sin_a else None
+
+    def __getstate__(self) -> dict:
+        # copies (copy, deepcopy, pickle) make px and px_sin_a separate arrays that identity would still pair
+        return {**self.__dict__, "px_sin_a": None, "_checked": ()}
 
 
 @dataclass

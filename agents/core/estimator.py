@@ -65,7 +65,9 @@ class Estimator(ABC):
 
     def predict_moments(self, state: Any, dt: float, rng: np.random.Generator, odom: NDArray, t: float) -> Moments:
         """:meth:`predict` over ``dt`` [s] then :meth:`moments` at ``t`` [s] from ``odom`` (A, 3), with no reading between
-        (a step without observations): the same numbers as the two calls. Default: the two calls."""
+        (a step without observations): the same numbers as the two calls. Default: the two calls. On such a step
+        :meth:`update` is not called (with no readings it does nothing): an estimator that overrides ``update`` to
+        act on every step should override this too."""
         self.predict(state, dt, rng)
         return self.moments(state, odom, t)
 

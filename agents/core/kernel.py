@@ -13,7 +13,7 @@ imported as ``agents.core._kernel``) fuses the per-particle passes of :class:`~a
 The draws, the weighting and the resampling are the same numpy code on both paths: a run with the kernel uses the
 same random numbers, and differs from the numpy path only by the rounding of the float32 passes (the kernel is the
 more accurate of the two: within 4 ulp of the float64 transform, where numpy's ``cos(2 pi u)`` rounds its argument
-first; the float64 rotation is numpy's own, bit for bit). A run's trajectories then part after some steps, as any
+first; the float64 rotation is the reference's, bit for bit where both use the same libm). A run's trajectories then part after some steps, as any
 change of rounding makes them. On every x86-64 the kernel gives the same bits (AVX2 chosen at run time, no FMA
 contraction, fixed summation order), so distributed and in-process runs still agree bit for bit when both use it.
 

@@ -232,6 +232,12 @@ def _box_muller_into(
     np.multiply(out, r, out)  # both halves in one pass
 
 
+def _contiguous(a: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``a`` as the kernel reads it (each cloud's particles side by side): itself when C-contiguous (the state's own
+    arrays are), else a copy (a state whose weights were replaced by a strided array)."""
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
+
+
 _EPS = np.float32(1e-18)
 _ONE = np.float32(1.0)
 
@@ -330,16 +336,18 @@ class ParticleBelief(Estimator):
             q += out
 
     def predict_moments(self, state: ParticleState, dt: float, rng: np.random.Generator, odom: NDArray, t: float) -> Moments:
-        """With the compiled kernel, the walk and the moments pass in one call (the same numbers as the two)."""
+        """With the compiled kernel, the walk and the moments pass in one call (the same numbers as the two; the
+        kernel checks every argument before it moves a particle)."""
         kern = self._kernel
         if kern is None or not state.w.size:
             return super().predict_moments(state, dt, rng, odom, t)
         odom = np.asarray(odom, np.float64)
         draws = self._walk_draws(state, dt, rng)
+        w = _contiguous(state.w)
         if draws is None:
-            r = kern.moments(state.q, state.w, odom)
+            r = kern.moments(state.q, w, odom)
         else:
-            r = kern.walk_moments(state.q, draws[1], draws[0], state.w, odom)
+            r = kern.walk_moments(state.q, draws[1], draws[0], w, odom)
         return Moments.laid_out(r, self.fresh(state, t) & state.initialized)
 
     def predict_rows(self, state: ParticleState, dt: NDArray, rngs: Sequence[np.random.Generator], widths: NDArray) -> None:
@@ -482,7 +490,7 @@ class ParticleBelief(Estimator):
         numpy reference's moments pass and rotation (the same rotation, in the same order: see ``_kernel.moments``)."""
         kern = self._kernel
         if kern is not None and state.w.size:
-            return kern.moments(state.q, state.w, odom)
+            return kern.moments(state.q, _contiguous(state.w), odom)
         m = self._local_unit(state, odom).astype(np.float64)
         th = odom[:, 2, None]
         c, s = np.cos(th), np.sin(th)

@@ -74,7 +74,7 @@ class KheperaOptions(DriveSettings, frozen=True, kw_only=True, forbid_unknown_fi
                 f"odom_rate {self.odom_rate:g} Hz looks at the {self.cmd_timeout:g} s deadman less than twice within it: "
                 f"give odom_rate >= {2.0 / self.cmd_timeout:g} Hz or a longer cmd_timeout"
             )
-        # the period's own command is never held back: a min_period longer than the period would be one in name only
+        # the period's command waits for min_period too: a min_period longer than the period would hold every one of them
         if self.min_period > 1.0 / self.odom_rate:
             raise ValueError(
                 f"min_period {self.min_period:g} s is longer than the command period of {1.0 / self.odom_rate:g} s "

@@ -179,9 +179,7 @@ class Ros2Gateway:
             if action == "idle":
                 arrived.wait(min(wait, WAKE_SLICE))
                 continue
-            if action == "arrival":
-                self.stats["arrival_commands"] += 1
-            else:
+            if action == "period":
                 if clock.period_begins(now):
                     self.stats["late_periods"] += 1
                 self.stats["periods"] += 1
@@ -189,6 +187,8 @@ class Ros2Gateway:
             clock.sent(time.monotonic())
             self._send(pub, wheels)
             self.stats["twist_commands"] += 1
+            if action == "arrival":
+                self.stats["arrival_commands"] += 1
 
 
 def stop_robot(session: zenoh.Session, s: Ros2GatewaySettings, repeats: int = 3, timeout: float = 2.0) -> bool:

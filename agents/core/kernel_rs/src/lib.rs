@@ -9,15 +9,17 @@
 //!
 //! `log`, `sin` and `cos` are the Cephes single-precision polynomials (about 1 ulp on their ranges), written
 //! here so that they vectorise: the platform's libm calls would not. The one float64 `cos` and `sin` per row (the
-//! robot's heading, in [`moments`]) are the platform's libm's, the functions numpy's float64 `cos` and `sin` call
-//! here, so the rotation gives numpy's bits (a test compares them).
+//! robot's heading, in [`moments`]) are the platform's libm's (one `sincos` call, which glibc rounds as its `cos`
+//! and `sin`, the functions numpy's float64 `cos` and `sin` call): the rotation gives the numpy reference's bits
+//! where numpy and the extension share that libm (a test compares them). Like the reference's, that one call
+//! depends on the libm, not on the instruction set chosen here.
 //!
 //! A robot's own step is a batch of one: its cost is mostly the calls around the arithmetic, so the step without a
 //! reading is one call ([`walk_moments`]) and the moments come back rotated and laid out for the control law.
 
 use numpy::ndarray::{s, Axis};
 use numpy::ndarray::{ArrayViewD, ArrayViewMutD};
-use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArrayDyn, PyReadwriteArrayDyn};
+use numpy::{PyArray, PyArray2, PyArrayDyn, PyArrayMethods, PyReadonlyArray, PyReadonlyArray1, PyReadwriteArray};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -163,12 +165,6 @@ fn row<'a>(a: &'a ArrayViewD<'a, f32>, h: usize, r: usize, what: &str) -> PyResu
         .ok_or_else(|| PyValueError::new_err(format!("{what}: each row's particles must be contiguous")))
 }
 
-fn row_mut<'a>(a: ArrayViewMutD<'a, f32>, r: usize, what: &str) -> PyResult<&'a mut [f32]> {
-    a.index_axis_move(Axis(0), r)
-        .into_slice()
-        .ok_or_else(|| PyValueError::new_err(format!("{what}: each row's particles must be contiguous")))
-}
-
 /// The walk's -2 sigma^2 [m^2]: one for every row (a batch stepped over one dt) or one per row.
 #[derive(FromPyObject)]
 enum Scale<'py> {
@@ -183,19 +179,35 @@ enum Scale<'py> {
 /// float32 for every row or (R,) float32 per row; a row whose scale is 0 is not moved. Each row's trailing axes
 /// (its slots and particles, K x P) must be contiguous in every array.
 #[pyfunction]
-fn walk(q: PyReadwriteArrayDyn<'_, f32>, uniforms: PyReadonlyArrayDyn<'_, f32>, scale: Scale<'_>) -> PyResult<()> {
-    let mut q = q;
-    walk_views(q.as_array_mut(), uniforms.as_array(), &scale)
+fn walk(q: &Bound<'_, PyArrayDyn<f32>>, uniforms: &Bound<'_, PyArrayDyn<f32>>, scale: Scale<'_>) -> PyResult<()> {
+    let uni = readonly(uniforms, "uniforms")?;
+    let mut q = readwrite(q, "q")?;
+    let q = q.as_array_mut();
+    let scales = check_walk(q.view(), uni.as_array(), &scale)?;
+    walk_views(q, uni.as_array(), &scales);
+    Ok(())
 }
 
-fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &Scale<'_>) -> PyResult<()> {
-    let shape = q.shape().to_vec();
+/// An array to read, or ValueError (not rust-numpy's panic) when it cannot be borrowed (it is being written).
+fn readonly<'py, T: numpy::Element, D: numpy::ndarray::Dimension>(a: &Bound<'py, PyArray<T, D>>, what: &str) -> PyResult<PyReadonlyArray<'py, T, D>> {
+    a.try_readonly().map_err(|e| PyValueError::new_err(format!("{what}: {e}")))
+}
+
+/// An array to write, or ValueError when it is read-only or also passed as another argument.
+fn readwrite<'py, T: numpy::Element, D: numpy::ndarray::Dimension>(a: &Bound<'py, PyArray<T, D>>, what: &str) -> PyResult<PyReadwriteArray<'py, T, D>> {
+    a.try_readwrite().map_err(|e| PyValueError::new_err(format!("{what}: {e} (a read-only array, or one passed twice)")))
+}
+
+/// The walk's arguments checked (shapes, every moved row contiguous) before anything is written: a refused call
+/// changes nothing. Returns the scale of every row.
+fn check_walk(q: ArrayViewD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &Scale<'_>) -> PyResult<Vec<f32>> {
+    let shape = q.shape();
     let rows = if shape.len() >= 2 { shape[1] } else { 0 };
     let scales: Vec<f32> = match scale {
         Scale::One(s) => vec![*s; rows],
         Scale::Rows(a) => a.as_array().to_vec(),
     };
-    if shape.len() < 2 || shape[0] != 2 || uni.shape() != shape.as_slice() || scales.len() != rows {
+    if shape.len() < 2 || shape[0] != 2 || uni.shape() != shape || scales.len() != rows {
         return Err(PyValueError::new_err(format!(
             "walk: q {:?}, uniforms {:?}, scale of {} rows: expected (2, R, ...), the same, and R",
             shape,
@@ -203,18 +215,29 @@ fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &S
             scales.len()
         )));
     }
+    for (r, &s) in scales.iter().enumerate() {
+        if s != 0.0 {
+            for h in 0..2 {
+                row(&q, h, r, "q")?;
+                row(&uni, h, r, "uniforms")?;
+            }
+        }
+    }
+    Ok(scales)
+}
+
+/// Box-Muller and the move on arguments [`check_walk`] accepted.
+fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scales: &[f32]) {
     let avx2 = has_avx2();
     let (mut qx, mut qy) = q.view_mut().split_at(Axis(0), 1);
     for (r, &s) in scales.iter().enumerate() {
         if s == 0.0 {
             continue;
         }
-        let x = row_mut(qx.view_mut().index_axis_move(Axis(0), 0), r, "q")?;
-        let y = row_mut(qy.view_mut().index_axis_move(Axis(0), 0), r, "q")?;
-        let (u, phi) = (row(&uni, 0, r, "uniforms")?, row(&uni, 1, r, "uniforms")?);
-        if u.len() != x.len() || phi.len() != x.len() || y.len() != x.len() {
-            return Err(PyValueError::new_err("walk: rows of different lengths"));
-        }
+        let checked = "checked by check_walk";
+        let x = qx.view_mut().index_axis_move(Axis(0), 0).index_axis_move(Axis(0), r).into_slice().expect(checked);
+        let y = qy.view_mut().index_axis_move(Axis(0), 0).index_axis_move(Axis(0), r).into_slice().expect(checked);
+        let (u, phi) = (row(&uni, 0, r, "uniforms").expect(checked), row(&uni, 1, r, "uniforms").expect(checked));
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
         if avx2 {
             unsafe { walk_row_avx2(x, y, u, phi, s) };
@@ -222,7 +245,6 @@ fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &S
         }
         walk_row(x, y, u, phi, s)
     }
-    Ok(())
 }
 
 /// The moments the control laws need (Eq. 6 / 14), per cloud (row r, slot k): the four weighted float32 sums of
@@ -236,16 +258,17 @@ fn walk_views(mut q: ArrayViewMutD<'_, f32>, uni: ArrayViewD<'_, f32>, scale: &S
 #[pyfunction]
 fn moments<'py>(
     py: Python<'py>,
-    q: PyReadonlyArrayDyn<'py, f32>,
-    w: PyReadonlyArrayDyn<'py, f32>,
-    odom: PyReadonlyArray2<'py, f64>,
+    q: &Bound<'py, PyArrayDyn<f32>>,
+    w: &Bound<'py, PyArrayDyn<f32>>,
+    odom: &Bound<'py, PyArray2<f64>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
-    let out = rotated_sums(q.as_array(), w.as_array(), odom.as_array())?;
-    Ok(numpy::PyArray3::from_owned_array(py, out))
+    let (q, w, o) = (readonly(q, "q")?, readonly(w, "w")?, readonly(odom, "odom")?);
+    check_moments(q.as_array(), w.as_array(), o.as_array())?;
+    Ok(numpy::PyArray3::from_owned_array(py, rotated_sums(q.as_array(), w.as_array(), o.as_array())))
 }
 
-/// [`moments`] on views: (4, R, K) float64.
-fn rotated_sums(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarray::ArrayView2<'_, f64>) -> PyResult<numpy::ndarray::Array3<f64>> {
+/// The moments' arguments checked: shapes, and every cloud's particles contiguous in q and w.
+fn check_moments(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarray::ArrayView2<'_, f64>) -> PyResult<()> {
     let (qs, ws) = (q.shape(), w.shape());
     if qs.len() != 4 || qs[0] != 2 || ws != &qs[1..] || o.dim() != (qs[1], 3) {
         return Err(PyValueError::new_err(format!(
@@ -255,19 +278,31 @@ fn rotated_sums(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarra
             o.shape()
         )));
     }
-    let (rows, slots) = (qs[1], qs[2]);
+    for r in 0..qs[1] {
+        for k in 0..qs[2] {
+            let clouds = [q.slice(s![0, r, k, ..]), q.slice(s![1, r, k, ..]), w.slice(s![r, k, ..])];
+            if clouds.iter().any(|c| c.as_slice().is_none()) {
+                return Err(PyValueError::new_err("moments: each cloud's particles must be contiguous"));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// [`moments`] on arguments [`check_moments`] accepted: (4, R, K) float64.
+fn rotated_sums(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarray::ArrayView2<'_, f64>) -> numpy::ndarray::Array3<f64> {
+    let (rows, slots) = (q.shape()[1], q.shape()[2]);
     let avx2 = has_avx2();
     let mut out = numpy::ndarray::Array3::<f64>::zeros((4, rows, slots));
     let (qx, qy) = (q.index_axis(Axis(0), 0), q.index_axis(Axis(0), 1));
+    let checked = "checked by check_moments";
     for r in 0..rows {
         let (ox, oy, th) = (o[[r, 0]] as f32, o[[r, 1]] as f32, o[[r, 2]]);
+        // (the compiler makes these one libm sincos call, which rounds as libm's cos and sin: numpy's here, tested)
         let (c, s) = (th.cos(), th.sin());
         for k in 0..slots {
             let (xv, yv, wv) = (qx.slice(s![r, k, ..]), qy.slice(s![r, k, ..]), w.slice(s![r, k, ..]));
-            let (x, y, wc) = match (xv.as_slice(), yv.as_slice(), wv.as_slice()) {
-                (Some(x), Some(y), Some(wc)) => (x, y, wc),
-                _ => return Err(PyValueError::new_err("moments: each cloud's particles must be contiguous")),
-            };
+            let (x, y, wc) = (xv.to_slice().expect(checked), yv.to_slice().expect(checked), wv.to_slice().expect(checked));
             #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
             let m = if avx2 { unsafe { local_cloud_avx2(x, y, wc, ox, oy) } } else { local_cloud(x, y, wc, ox, oy) };
             #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
@@ -282,24 +317,27 @@ fn rotated_sums(q: ArrayViewD<'_, f32>, w: ArrayViewD<'_, f32>, o: numpy::ndarra
             out[[3, r, k]] = c * dy - s * dx; // E py
         }
     }
-    Ok(out)
+    out
 }
 
 /// [`walk`] then [`moments`] in one call (a step without readings: nothing happens between the two), with the same
-/// numbers as the two calls.
+/// numbers as the two calls; every argument is checked before q is moved (a refused call changes nothing).
 #[pyfunction]
 fn walk_moments<'py>(
     py: Python<'py>,
-    q: PyReadwriteArrayDyn<'py, f32>,
-    uniforms: PyReadonlyArrayDyn<'py, f32>,
+    q: &Bound<'py, PyArrayDyn<f32>>,
+    uniforms: &Bound<'py, PyArrayDyn<f32>>,
     scale: Scale<'py>,
-    w: PyReadonlyArrayDyn<'py, f32>,
-    odom: PyReadonlyArray2<'py, f64>,
+    w: &Bound<'py, PyArrayDyn<f32>>,
+    odom: &Bound<'py, PyArray2<f64>>,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
-    let mut q = q;
-    walk_views(q.as_array_mut(), uniforms.as_array(), &scale)?;
-    let out = rotated_sums(q.as_array(), w.as_array(), odom.as_array())?;
-    Ok(numpy::PyArray3::from_owned_array(py, out))
+    let (uni, w, o) = (readonly(uniforms, "uniforms")?, readonly(w, "w")?, readonly(odom, "odom")?);
+    let mut q = readwrite(q, "q")?;
+    let mut q = q.as_array_mut();
+    let scales = check_walk(q.view(), uni.as_array(), &scale)?;
+    check_moments(q.view(), w.as_array(), o.as_array())?;
+    walk_views(q.view_mut(), uni.as_array(), &scales);
+    Ok(numpy::PyArray3::from_owned_array(py, rotated_sums(q.view(), w.as_array(), o.as_array())))
 }
 
 /// The instruction set the kernel runs with here ("avx2" or "baseline"), for the benchmark's machine line.
