@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from schemas.codec import CODECS
-from schemas.messages import Odometry, Pose, Twist
+from schemas.messages import Belief, NeighborBelief, Odometry, Pose, Twist
 from services.config.runtime import free_tcp_port
 from services.config.zenoh_config import ZenohOptions, make_config
 from ros2_fakes import events, ros2_robot_or_skip
@@ -127,6 +127,56 @@ def test_hiroz_sees_our_nodes_and_decodes_our_poses(procs, lab) -> None:  # type
     got = events(listener, "pose")
     assert len(got) == 3 and all((e["x"], e["y"], e["frame_id"]) == (0.25, -0.75, "arena") for e in got), got
     assert all(math.isclose(e["yaw"], -2.5, abs_tol=1e-9) and e["stamp"] >= 1700000000.0 for e in got), got
+
+
+def test_hiroz_decodes_our_beliefs_in_the_arena_frame(procs, lab) -> None:  # type: ignore[no-untyped-def]
+    """swarm ros2 view --beliefs: r0's belief of r1 (in r0's frame) reaches a hiroz subscriber as a
+    PoseWithCovarianceStamped in the arena frame, moved by r0's pose; what cannot be drawn is counted."""
+    endpoint, _, session = lab
+    view = swarm(procs, endpoint, "view", "--beliefs")
+    view.wait_for_line("belief/<neighbour>")
+    listener = procs.start([str(ros2_robot_or_skip()), "listen", "--connect", endpoint, "--topic", "/swarm/demo/r0/belief/r1",
+                            "--type", "pose_cov", "--count", "2", "--timeout", "15"])  # fmt: skip
+    listener.wait_for_line('"event":"ready"', timeout=15)
+    pose_pub, belief_pub = session.declare_publisher("swarm/demo/r0/pose"), session.declare_publisher("swarm/demo/r0/belief")
+    stray = session.declare_publisher("swarm/demo/r2/belief")  # r2's pose never comes: counted, not drawn
+    nb = NeighborBelief(neighbor="r1", x=1.0, y=0.5, cov_xx=0.04, cov_xy=0.01, cov_yy=0.09, ess=300.0)
+    no_name = NeighborBelief(neighbor="3pi", x=0.0, y=1.0, cov_xx=0.01, cov_xy=0.0, cov_yy=0.01, ess=1.0)  # not a ROS 2 name
+    th = -2.5
+    seq = 0
+    while listener.poll() is None and seq < 300:
+        pose_pub.put(CODECS["pose"].encode(Pose(robot="r0", t=1700000000.0 + seq, seq=seq, x=0.25, y=-0.75, theta=th, source="tracker")))
+        belief_pub.put(CODECS["belief"].encode(Belief(robot="r0", t=1700000000.0 + seq, seq=seq, neighbors=[no_name, nb], controller="bayesian")))
+        stray.put(CODECS["belief"].encode(Belief(robot="r2", t=1700000000.0 + seq, seq=seq, neighbors=[nb])))
+        seq += 1
+        time.sleep(0.05)
+    belief_pub.put(CODECS["belief"].encode(Belief(robot="r9", t=0.0, seq=seq, neighbors=[nb])))  # on r0's key: refused
+    assert listener.wait(5) == 0, listener.output()
+    got = events(listener, "pose_cov")
+    c, s = math.cos(th), math.sin(th)
+    want_x, want_y = 0.25 + c * 1.0 - s * 0.5, -0.75 + s * 1.0 + c * 0.5
+    rot = [[c, -s], [s, c]]
+    sigma = [[0.04, 0.01], [0.01, 0.09]]
+    want_cov = [[sum(rot[i][a] * sigma[a][b] * rot[j][b] for a in range(2) for b in range(2)) for j in range(2)] for i in range(2)]
+    assert len(got) == 2, got
+    for e in got:
+        assert e["frame_id"] == "arena" and e["stamp"] >= 1700000000.0 and e["yaw"] == 0.0, e
+        assert math.isclose(e["x"], want_x, abs_tol=1e-9) and math.isclose(e["y"], want_y, abs_tol=1e-9), e
+        cov = e["covariance"]
+        assert len(cov) == 36 and cov[35] == 1e6 and cov[14] == cov[21] == cov[28] == 0.0, cov  # z, roll, pitch exact
+        for i in range(2):
+            for j in range(2):
+                assert math.isclose(cov[6 * i + j], want_cov[i][j], abs_tol=1e-12), (cov, want_cov)
+    # the rotation kept the ellipse: the same trace as in r0's own frame
+    assert math.isclose(got[0]["covariance"][0] + got[0]["covariance"][7], 0.13, rel_tol=1e-12)
+    view.wait_for_line("r0's belief of 3pi is not published", stream="stderr", timeout=5)  # warned once, before
+    view.wait_for_line("'rejected': 1", stream="stderr", timeout=5)  # its status line (every second) counts the refused one
+    view.send_signal(signal.SIGTERM)
+    assert view.wait(10) == 0, view.output()
+    final = view.wait_for_line("ros2 view counters")
+    counters = {k: int(v) for k, v in (p.strip().rsplit(" ", 1) for p in final.split(":", 1)[1].split(","))}
+    assert counters["beliefs"] >= 2 and counters["beliefs_without_pose"] >= 1 and counters["rejected"] >= 1, final
+    assert counters["robots"] == 1 and counters["unnamed"] >= 1, final  # r0's belief of 3pi, each time
 
 
 def test_a_killed_gateway_leaves_the_robot_driving_until_stop_robot(procs, lab) -> None:  # type: ignore[no-untyped-def]

@@ -19,7 +19,7 @@ DESCRIPTION = (
 ROBOT_FIELDS = ("robot", "swarm", "namespace", "cmd_vel", "odom", "twist", "frame_id", "transport", "domain", "axle", "max_speed", "max_accel",
                 "cmd_timeout", "rate", "min_period", "status_every")  # fmt: skip
 TRACKER_FIELDS = ("swarm", "template", "transport", "domain", "heading_offset", "heading_sign", "origin", "lost_after", "status_every")
-VIEW_FIELDS = ("swarm", "prefix", "frame_id", "transport", "domain", "status_every")
+VIEW_FIELDS = ("swarm", "prefix", "beliefs", "frame_id", "transport", "domain", "status_every")
 
 
 def _transport(p: argparse.ArgumentParser) -> None:
@@ -84,6 +84,8 @@ def _tracker_arguments(p: argparse.ArgumentParser) -> None:
 
 def _view_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", metavar="TOPIC", help="the topics' prefix: <prefix>/<robot>/pose (default /swarm/<swarm>)")
+    p.add_argument("--beliefs", action="store_true", default=None,
+                   help="also each agent's beliefs: <prefix>/<observer>/belief/<neighbour> (PoseWithCovarianceStamped, arena frame)")
     p.add_argument("--frame-id", help="the poses' frame (default arena)")
     _transport(p)
     p.add_argument("--status-every", type=positive_float, help="log the counters every S seconds (default 10)")
@@ -104,9 +106,11 @@ SUBCOMMANDS = {
                 "frame offset and origin). Malformed CDR, NaN and zero quaternions are counted; a body unheard for "
                 "--lost-after s is counted lost once.",
                 _tracker_arguments),
-    "view": ("publish every robot's pose to ROS 2 as PoseStamped (ros2 topic echo, RViz2, Foxglove)",
+    "view": ("publish every robot's pose (and, --beliefs, every agent's beliefs) to ROS 2 (ros2 topic echo, RViz2, Foxglove)",
              "Each robot's pose key becomes the ROS 2 topic <prefix>/<robot>/pose (geometry_msgs/PoseStamped), from one node "
-             "named swarm_view.",
+             "named swarm_view. With --beliefs, each agent's belief of each neighbour becomes <prefix>/<observer>/belief/"
+             "<neighbour> (geometry_msgs/PoseWithCovarianceStamped in the arena frame, from the observer's latest pose: the "
+             "position and its x/y covariance; the heading is not estimated, its variance 1e6). Bad payloads are counted.",
              _view_arguments),
 }  # fmt: skip
 
@@ -150,7 +154,10 @@ def run(args: argparse.Namespace) -> int:
 
         settings = settings_from_args(Ros2ViewSettings, args, list(VIEW_FIELDS))
         make = Ros2View
-        line = f"ros2 view: swarm/{settings.swarm}/<robot>/pose -> {settings.topic_prefix}/<robot>/pose, over {settings.transport}"
+        line = f"ros2 view: swarm/{settings.swarm}/<robot>/pose -> {settings.topic_prefix}/<robot>/pose"
+        if settings.beliefs:
+            line += f", swarm/{settings.swarm}/<robot>/belief -> {settings.topic_prefix}/<robot>/belief/<neighbour>"
+        line += f", over {settings.transport}"
     stop = stop_on_signals()
     with session(options_from_args(args)) as sess:
         service = make(sess, settings)

@@ -38,12 +38,12 @@ from typing import TYPE_CHECKING, Any
 import msgspec
 import numpy as np
 
-from agents.core.geometry import local_rotation, relative_to_odom
 from schemas.codec import Rejections, decode_data
 from schemas.keys import Keys
-from schemas.messages import Belief, NeighborBelief, Pose
+from schemas.messages import Belief, Pose
 from services.record.foxglove import FOXGLOVE_FRAME_TRANSFORMS_SCHEMA, FOXGLOVE_TF, TF_TOPIC, frame_transform
 from services.record.mcap_io import schema_bytes, schema_name, to_ns
+from services.view.arena import belief_in_arena
 
 if TYPE_CHECKING:
     import zenoh
@@ -68,15 +68,6 @@ PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15
 
 class BridgeStartError(RuntimeError):
     """The Foxglove server could not start (typically: the port is taken)."""
-
-
-def belief_in_arena(pose: Pose, nb: NeighborBelief) -> tuple[np.ndarray, np.ndarray]:
-    """A neighbour's belief (observer frame) in the arena frame with the observer's ``pose``: mean (2,), covariance (2, 2)."""
-    odom = np.array([[pose.x, pose.y, pose.theta]])
-    mx, my = relative_to_odom(np.array([nb.x]), np.array([nb.y]), odom)
-    rot = local_rotation(np.array(-pose.theta))  # R(-(-theta)) = R(theta): observer frame -> arena
-    cov = np.array([[nb.cov_xx, nb.cov_xy], [nb.cov_xy, nb.cov_yy]])
-    return np.array([mx[0], my[0]]), rot @ cov @ rot.T
 
 
 def ellipse_points(mean: np.ndarray, cov: np.ndarray, sigma: float = ELLIPSE_SIGMA, n: int = ELLIPSE_POINTS) -> np.ndarray:

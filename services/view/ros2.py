@@ -1,12 +1,19 @@
-"""``swarm ros2 view``: the swarm seen from ROS 2: every robot's pose as ``geometry_msgs/PoseStamped``.
+"""``swarm ros2 view``: the swarm seen from ROS 2: every robot's pose as ``geometry_msgs/PoseStamped`` and, with
+``beliefs``, what every agent believes of its neighbours as ``geometry_msgs/PoseWithCovarianceStamped``.
 
 Each robot's ``Pose`` on ``swarm/<swarm>/<robot>/pose`` (simulated, tracked or replayed) is published on the
 ROS 2 topic ``<prefix>/<robot>/pose`` (default prefix ``/swarm/<swarm>``; frame ``arena``), by one ROS 2 node
 (``swarm_view``) of our Zenoh session, so ``ros2 topic echo`` or RViz2/Foxglove on the ROS 2 side show the
-swarm (over rmw_zenoh natively; over DDS through zenoh-plugin-ros2dds). A robot whose name is not a ROS 2
-name is published with ``-`` as ``_`` (``r-0`` -> ``r_0``); one that still is not (``3pi``), or that would share
-another's topic (``r-0`` beside ``r_0``), is not published: counted (``unnamed``) and named in one warning.
-Bad payloads are counted by the codec (``rejected``), never a crash.
+swarm (over rmw_zenoh natively; over DDS through zenoh-plugin-ros2dds). With ``beliefs``, each agent's
+``Belief`` (its neighbours' positions in its own frame, with their covariances) is moved into the arena frame with
+the observer's latest pose (:func:`services.view.arena.belief_in_arena`, as the other views draw it) and each
+neighbour's estimate published on ``<prefix>/<observer>/belief/<neighbour>``: the position and its x/y covariance,
+the heading not estimated (its variance :data:`~services.real.protocols.ros2.UNKNOWN_VARIANCE`). A belief whose
+observer's pose is not known yet is counted (``beliefs_without_pose``), not published.
+
+A robot whose name is not a ROS 2 name is published with ``-`` as ``_`` (``r-0`` -> ``r_0``); one that still is
+not (``3pi``), or that would share another's topic (``r-0`` beside ``r_0``), is not published: counted
+(``unnamed``) and named in one warning. Bad payloads are counted by the codec (``rejected``), never a crash.
 """
 
 from __future__ import annotations
@@ -17,21 +24,25 @@ from contextlib import ExitStack
 
 import zenoh
 
-from schemas.codec import CODECS, Rejections
+from schemas.codec import Rejections, decode_data
 from schemas.keys import Keys
+from schemas.messages import Belief, Pose
 from services.config.settings import Name, Seconds, Settings
 from services.real.gateways.ros2 import Domain
 from services.real.links.ros2 import RosNode, RosPublisher
-from services.real.protocols.ros2 import POSE_STAMPED, Transport, check_topic, encode_pose_stamped
+from services.real.protocols.ros2 import POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED, Transport, check_topic, encode_pose_stamped, encode_pose_with_covariance
+from services.view.arena import belief_in_arena
 
 log = logging.getLogger("swarm.ros2")
 
 
 class Ros2ViewSettings(Settings, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """``swarm ros2 view``'s settings: the swarm, the topics' prefix ("" -> ``/swarm/<swarm>``), transport, domain."""
+    """``swarm ros2 view``'s settings: the swarm, the topics' prefix ("" -> ``/swarm/<swarm>``), whether the agents'
+    beliefs are published too, transport, domain."""
 
     swarm: Name = "demo"
     prefix: str = ""
+    beliefs: bool = False
     frame_id: str = "arena"
     transport: Transport = "rmw_zenoh"
     domain: Domain = 0
@@ -53,26 +64,67 @@ class Ros2View:
         self.s = s
         self.keys = Keys(s.swarm)
         self.rejections = Rejections()
-        self.stats = {"poses": 0, "unnamed": 0}
-        self._pubs: dict[str, RosPublisher | None] = {}  # None: a robot ROS 2 cannot name (counted, warned once)
-        self._topics: dict[str, str] = {}  # topic -> its robot
+        self.stats = {"poses": 0, "beliefs": 0, "beliefs_without_pose": 0, "unnamed": 0}
+        # per topic's owner ((robot,) for its pose, (observer, neighbour) for a belief): None for one ROS 2 cannot
+        # name (counted, warned once)
+        self._pubs: dict[tuple[str, ...], RosPublisher | None] = {}
+        self._topics: dict[str, tuple[str, ...]] = {}  # topic -> its owner
+        self._poses: dict[str, Pose] = {}  # each robot's latest pose: where its beliefs are drawn from
         self._lock = threading.Lock()
         self._closed = False
 
     def counters(self) -> dict[str, int]:
-        return {**self.stats, "robots": sum(p is not None for p in self._pubs.values()), "rejected": self.rejections.total}
+        robots = sum(p is not None for owner, p in self._pubs.items() if len(owner) == 1)
+        return {**self.stats, "robots": robots, "rejected": self.rejections.total}
 
-    def _publisher(self, node: RosNode, robot: str) -> RosPublisher | None:
-        topic = f"{self.s.topic_prefix}/{robot.replace('-', '_')}/pose"
+    def _publisher(self, node: RosNode, owner: tuple[str, ...]) -> RosPublisher | None:
+        """The publisher of ``owner``'s topic, declared on its first message (under the lock), or None (warned)."""
+        if owner in self._pubs:
+            return self._pubs[owner]
+        names = [n.replace("-", "_") for n in owner]
+        topic = f"{self.s.topic_prefix}/{names[0]}/pose" if len(owner) == 1 else f"{self.s.topic_prefix}/{names[0]}/belief/{names[1]}"
+        pub = None
         try:
             check_topic(topic)
             if topic in self._topics:
-                raise ValueError(f"{topic} is already {self._topics[topic]}'s")
+                raise ValueError(f"{topic} is already {'/'.join(self._topics[topic])}'s")
         except ValueError as exc:
-            log.warning("robot %s is not published to ROS 2: %s", robot, exc)
-            return None
-        self._topics[topic] = robot
-        return node.publisher(topic, POSE_STAMPED)  # its tokens then show it in the ROS 2 graph
+            what = f"robot {owner[0]}" if len(owner) == 1 else f"{owner[0]}'s belief of {owner[1]}"
+            log.warning("%s is not published to ROS 2: %s", what, exc)
+        else:
+            self._topics[topic] = owner
+            pub = node.publisher(topic, POSE_STAMPED if len(owner) == 1 else POSE_WITH_COVARIANCE_STAMPED)  # its tokens show it in the graph
+        self._pubs[owner] = pub
+        return pub
+
+    def _on_pose(self, node: RosNode, pose: Pose) -> None:
+        with self._lock:  # the publishers are declared here, on a robot's first pose, and undeclared after closing
+            if self._closed:
+                return
+            self._poses[pose.robot] = pose
+            pub = self._publisher(node, (pose.robot,))
+            if pub is None:
+                self.stats["unnamed"] += 1
+                return
+            self.stats["poses"] += 1
+            pub.publish(encode_pose_stamped(pose.x, pose.y, pose.theta, pose.t, self.s.frame_id))
+
+    def _on_belief(self, node: RosNode, belief: Belief) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            pose = self._poses.get(belief.robot)
+            if pose is None:
+                self.stats["beliefs_without_pose"] += 1
+                return
+            for nb in belief.neighbors:
+                pub = self._publisher(node, (belief.robot, nb.neighbor))
+                if pub is None:
+                    self.stats["unnamed"] += 1
+                    continue
+                mean, cov = belief_in_arena(pose, nb)
+                pub.publish(encode_pose_with_covariance(float(mean[0]), float(mean[1]), cov, belief.t, self.s.frame_id))
+                self.stats["beliefs"] += 1
 
     def run(self, stop: threading.Event) -> dict[str, int]:
         with ExitStack() as stack:
@@ -81,28 +133,22 @@ class Ros2View:
             pubs = stack.enter_context(ExitStack())
             node = RosNode(self.session, pubs, self.s.transport, self.s.domain, "", "swarm_view")
 
-            def on_pose(sample: zenoh.Sample) -> None:
-                pose = CODECS["pose"].decode(sample.payload.to_bytes(), str(sample.key_expr), self.rejections)
-                if pose is None:
-                    return
-                with self._lock:  # the publishers are declared here, on the robot's first pose, and undeclared after closing
-                    if self._closed:
-                        return
-                    if pose.robot not in self._pubs:
-                        self._pubs[pose.robot] = self._publisher(node, pose.robot)
-                    pub = self._pubs[pose.robot]
-                    if pub is None:
-                        self.stats["unnamed"] += 1
-                        return
-                    self.stats["poses"] += 1
-                    pub.publish(encode_pose_stamped(pose.x, pose.y, pose.theta, pose.t, self.s.frame_id))
+            def on_sample(sample: zenoh.Sample) -> None:
+                # (the robot's name in the key and in the message must agree: a belief is drawn from its observer's pose)
+                got = decode_data(self.keys, str(sample.key_expr), sample.payload.to_bytes(), self.rejections)
+                if got is not None and got[0] == "pose":
+                    self._on_pose(node, got[1])  # type: ignore[arg-type]
+                elif got is not None and got[0] == "belief":
+                    self._on_belief(node, got[1])  # type: ignore[arg-type]
 
             def close() -> None:
                 with self._lock:
                     self._closed = True
 
             stack.callback(close)
-            stack.enter_context(self.session.declare_subscriber(self.keys.every("pose"), on_pose))
+            stack.enter_context(self.session.declare_subscriber(self.keys.every("pose"), on_sample))
+            if self.s.beliefs:
+                stack.enter_context(self.session.declare_subscriber(self.keys.every("belief"), on_sample))
             while not stop.wait(self.s.status_every):
                 log.info("ros2 view status: %s", self.counters())
         counters = self.counters()

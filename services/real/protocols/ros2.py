@@ -29,7 +29,12 @@ TWIST = "geometry_msgs/msg/Twist"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-TYPES = (TWIST, TWIST_STAMPED, ODOMETRY, POSE_STAMPED)
+POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+TYPES = (TWIST, TWIST_STAMPED, ODOMETRY, POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED)
+# [rad^2] the heading variance of an estimate that has none (a neighbour's position only): "unknown" in ROS 2's
+# convention of a large variance for a variable not estimated (robot_localization's; RViz draws the position's
+# ellipse either way)
+UNKNOWN_VARIANCE = 1e6
 Transport = Literal["rmw_zenoh", "dds"]
 TRANSPORTS: tuple[Transport, ...] = ("rmw_zenoh", "dds")
 # rmw_zenoh's default for a publisher or subscription of the ROS 2 default profile (reliable, volatile, keep
@@ -189,6 +194,25 @@ def encode_pose_stamped(x: float, y: float, theta: float, t: float, frame_id: st
         orientation=ts["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
     )
     return bytes(typestore().serialize_cdr(ts[POSE_STAMPED](header=_header(t, frame_id), pose=pose), POSE_STAMPED))
+
+
+def encode_pose_with_covariance(x: float, y: float, cov: Any, t: float, frame_id: str = "world") -> bytes:
+    """``PoseWithCovarianceStamped`` of a planar position estimate: mean ``x``, ``y`` [m] and its covariance ``cov``
+    (2, 2) [m^2] in the x/y block of the 6 x 6 (row-major x, y, z, roll, pitch, yaw); z, roll and pitch exact (a
+    planar estimate: variance 0), the heading not estimated (identity orientation, variance
+    :data:`UNKNOWN_VARIANCE`); stamped ``t`` [s]."""
+    import numpy as np
+
+    ts = typestore().types
+    c = np.zeros((6, 6))
+    c[:2, :2] = cov
+    c[5, 5] = UNKNOWN_VARIANCE
+    pose = ts["geometry_msgs/msg/Pose"](
+        position=ts["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
+        orientation=ts["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    msg = ts[POSE_WITH_COVARIANCE_STAMPED](header=_header(t, frame_id), pose=ts["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=c.ravel()))
+    return bytes(typestore().serialize_cdr(msg, POSE_WITH_COVARIANCE_STAMPED))
 
 
 def encode_odometry(t: float, x: float, y: float, theta: float, u: float, omega: float, frame_id: str = "odom") -> bytes:

@@ -12,8 +12,9 @@
 //!   swarm-ros2-robot graph  --connect E --node NAME [--timeout S]
 //!       waits until the ROS 2 graph (liveliness tokens) has a node NAME, prints the nodes, the topics and that
 //!       node's own publishers and subscriptions (name, DDS type) as JSON.
-//!   swarm-ros2-robot listen --connect E --topic T [--count N] [--timeout S]
-//!       subscribes PoseStamped on T and prints each as a JSON line (x, y, yaw, frame_id, stamp).
+//!   swarm-ros2-robot listen --connect E --topic T [--type pose|pose_cov] [--count N] [--timeout S]
+//!       subscribes PoseStamped (or PoseWithCovarianceStamped) on T and prints each as a JSON line (x, y, yaw,
+//!       frame_id, stamp; with pose_cov the 36 covariance entries too).
 //!
 //! Ends on stdin's end-of-file or SIGTERM (the default action); no multicast scouting, client mode.
 
@@ -26,7 +27,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use hiroz::context::{ZContext, ZContextBuilder};
 use hiroz::entity::EndpointKind;
 use hiroz::Builder;
-use hiroz_msgs::geometry_msgs::{PoseStamped, Twist, TwistStamped};
+use hiroz_msgs::geometry_msgs::{PoseStamped, PoseWithCovarianceStamped, Twist, TwistStamped};
 use hiroz_msgs::nav_msgs::Odometry;
 
 type Res<T> = Result<T, Box<dyn std::error::Error + Send + Sync>>;
@@ -269,27 +270,51 @@ fn listen(o: HashMap<String, String>) -> Res<()> {
     let count = num(&o, "count", 1.0) as usize;
     let timeout = num(&o, "timeout", 10.0);
     let node = ctx.create_node("pose_listener").build()?;
-    let sub = node.create_sub::<PoseStamped>(&topic).build()?;
-    out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
     let deadline = Instant::now() + Duration::from_secs_f64(timeout);
+    let kind = o.get("type").map(String::as_str).unwrap_or("pose");
+    let line = |event: &str, p: &hiroz_msgs::geometry_msgs::Pose, h: &hiroz_msgs::std_msgs::Header, extra: String| {
+        let q = &p.orientation;
+        out(format!(
+            "{{\"event\":\"{event}\",\"x\":{:.9},\"y\":{:.9},\"yaw\":{:.9},\"frame_id\":{:?},\"stamp\":{:.6}{extra}}}",
+            p.position.x,
+            p.position.y,
+            quat_yaw(q.x, q.y, q.z, q.w),
+            h.frame_id,
+            h.stamp.sec as f64 + h.stamp.nanosec as f64 * 1e-9
+        ));
+    };
     let mut n = 0;
-    while n < count {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            std::process::exit(1);
+    match kind {
+        "pose" => {
+            let sub = node.create_sub::<PoseStamped>(&topic).build()?;
+            out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
+            while n < count {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    std::process::exit(1);
+                }
+                if let Ok(m) = sub.recv_timeout(left) {
+                    line("pose", &m.pose, &m.header, String::new());
+                    n += 1;
+                }
+            }
         }
-        if let Ok(m) = sub.recv_timeout(left) {
-            let q = &m.pose.orientation;
-            out(format!(
-                "{{\"event\":\"pose\",\"x\":{:.9},\"y\":{:.9},\"yaw\":{:.9},\"frame_id\":{:?},\"stamp\":{:.6}}}",
-                m.pose.position.x,
-                m.pose.position.y,
-                quat_yaw(q.x, q.y, q.z, q.w),
-                m.header.frame_id,
-                m.header.stamp.sec as f64 + m.header.stamp.nanosec as f64 * 1e-9
-            ));
-            n += 1;
+        "pose_cov" => {
+            let sub = node.create_sub::<PoseWithCovarianceStamped>(&topic).build()?;
+            out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
+            while n < count {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    std::process::exit(1);
+                }
+                if let Ok(m) = sub.recv_timeout(left) {
+                    let cov: Vec<String> = m.pose.covariance.iter().map(|c| format!("{c:e}")).collect();
+                    line("pose_cov", &m.pose.pose, &m.header, format!(",\"covariance\":[{}]", cov.join(",")));
+                    n += 1;
+                }
+            }
         }
+        other => fail(&format!("--type {other}: pose or pose_cov")),
     }
     Ok(())
 }
