@@ -15,7 +15,9 @@ import time
 import zenoh
 
 from schemas.codec import CODECS, Rejections
-from services.real.drive import DriveModel
+from services.real.drive import CommandClock, DriveModel
+
+WAKE_SLICE = 0.05  # [s] the longest a drive loop waits for a twist before it looks at its stop event again
 
 
 class Commands:
@@ -36,6 +38,20 @@ class Commands:
                 taken = self.drive.twist(twist.u, twist.omega, time.monotonic())
             if taken:
                 self.arrived.set()
+
+    def due(self, clock: CommandClock, stop: threading.Event) -> tuple[str, float] | None:
+        """The drive loop's turn: ``(action, now)`` when ``clock`` says a command is due now (``"arrival"`` or
+        ``"period"``, ``now`` on ``time.monotonic``); else None after waiting (a twist held by ``min_period``, or until
+        a twist arrives, the next command is due or :data:`WAKE_SLICE` passes: the loop looks at ``stop`` again)."""
+        now = time.monotonic()
+        action, wait = clock.action(now, self.arrived.is_set())
+        if action == "hold":
+            stop.wait(wait)
+            return None
+        if action == "idle":
+            self.arrived.wait(min(wait, WAKE_SLICE))
+            return None
+        return action, now
 
     def command(self) -> tuple[float, float]:
         """The drive model's wheel speeds (left, right) [m/s] to send now; the latest twist goes with them (the arrival is cleared)."""

@@ -45,7 +45,6 @@ log = logging.getLogger("swarm.gateway")
 # speed_commands counts every D answered, arrival_commands those sent on a twist's arrival (between two periods)
 COUNTERS = ("periods", "late_periods", "speed_commands", "arrival_commands", "odometry", "missing_replies", "late_replies")
 MAX_REPLY_TIMEOUT = 2.0  # [s] a serial line at 115200 baud answers in milliseconds; seconds mean a broken link
-WAKE_SLICE = 0.05  # [s] the longest the drive loop waits for a twist before it looks at its stop event
 STOP_TIMEOUT = 5.0  # [s] stop_wheels: how long to keep trying a robot whose gateway died
 LATE_NOTE_EVERY = 10.0  # [s] the "replies come late" warning, at most this often
 
@@ -270,16 +269,11 @@ class Gateway:
         ticks = first.values
         t_read = time.monotonic()
         clock = CommandClock(period, self.s.min_period, t_read + period, last=time.monotonic())
-        arrived = self.commands.arrived
         while not stop.is_set():
-            now = time.monotonic()
-            action, wait = clock.action(now, arrived.is_set())
-            if action == "hold":
-                stop.wait(wait)  # a twist waits for min_period
+            due = self.commands.due(clock, stop)
+            if due is None:
                 continue
-            if action == "idle":
-                arrived.wait(min(wait, WAKE_SLICE))
-                continue
+            action, now = due
             wheels = self.commands.command()
             clock.sent(time.monotonic())
             if action == "arrival":

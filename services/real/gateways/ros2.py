@@ -39,7 +39,6 @@ from services.real.protocols.ros2 import ODOMETRY, TWIST, TWIST_STAMPED, CdrErro
 
 log = logging.getLogger("swarm.ros2")
 COUNTERS = ("periods", "late_periods", "twist_commands", "arrival_commands", "odometry", "malformed_odometry")
-WAKE_SLICE = 0.05  # [s] the longest the drive loop waits for a twist before it looks at its stop event
 Domain = Annotated[int, msgspec.Meta(ge=0, le=232, description="ROS_DOMAIN_ID")]
 
 
@@ -166,19 +165,14 @@ class Ros2Gateway:
         self._send(pub, self.commands.stop())  # a robot may still have an old command: zero first (sent outside the lock, as every command)
         clock = CommandClock(period, self.s.min_period, time.monotonic() + period)
         status_at = time.monotonic() + self.s.status_every
-        arrived = self.commands.arrived
         while not stop.is_set():
-            now = time.monotonic()
-            if now >= status_at:
-                status_at = now + self.s.status_every
+            if time.monotonic() >= status_at:
+                status_at = time.monotonic() + self.s.status_every
                 log.info("%s: ros2 gateway status: %s", self.s.robot, self.counters())
-            action, wait = clock.action(now, arrived.is_set())
-            if action == "hold":
-                stop.wait(wait)  # a twist waits for min_period
+            due = self.commands.due(clock, stop)
+            if due is None:
                 continue
-            if action == "idle":
-                arrived.wait(min(wait, WAKE_SLICE))
-                continue
+            action, now = due
             if action == "period":
                 if clock.period_begins(now):
                     self.stats["late_periods"] += 1

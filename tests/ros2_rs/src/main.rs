@@ -283,37 +283,30 @@ fn listen(o: HashMap<String, String>) -> Res<()> {
             h.stamp.sec as f64 + h.stamp.nanosec as f64 * 1e-9
         ));
     };
-    let mut n = 0;
+    // one loop for either type: subscribe, say ready, print each message until count or the deadline (exit 1)
+    macro_rules! receive {
+        ($ty:ty, $print:expr) => {{
+            let sub = node.create_sub::<$ty>(&topic).build()?;
+            out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
+            let mut n = 0;
+            while n < count {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    std::process::exit(1);
+                }
+                if let Ok(m) = sub.recv_timeout(left) {
+                    $print(&m);
+                    n += 1;
+                }
+            }
+        }};
+    }
     match kind {
-        "pose" => {
-            let sub = node.create_sub::<PoseStamped>(&topic).build()?;
-            out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
-            while n < count {
-                let left = deadline.saturating_duration_since(Instant::now());
-                if left.is_zero() {
-                    std::process::exit(1);
-                }
-                if let Ok(m) = sub.recv_timeout(left) {
-                    line("pose", &m.pose, &m.header, String::new());
-                    n += 1;
-                }
-            }
-        }
-        "pose_cov" => {
-            let sub = node.create_sub::<PoseWithCovarianceStamped>(&topic).build()?;
-            out(format!("{{\"event\":\"ready\",\"t\":{:.6}}}", now_s()));
-            while n < count {
-                let left = deadline.saturating_duration_since(Instant::now());
-                if left.is_zero() {
-                    std::process::exit(1);
-                }
-                if let Ok(m) = sub.recv_timeout(left) {
-                    let cov: Vec<String> = m.pose.covariance.iter().map(|c| format!("{c:e}")).collect();
-                    line("pose_cov", &m.pose.pose, &m.header, format!(",\"covariance\":[{}]", cov.join(",")));
-                    n += 1;
-                }
-            }
-        }
+        "pose" => receive!(PoseStamped, |m: &PoseStamped| line("pose", &m.pose, &m.header, String::new())),
+        "pose_cov" => receive!(PoseWithCovarianceStamped, |m: &PoseWithCovarianceStamped| {
+            let cov: Vec<String> = m.pose.covariance.iter().map(|c| format!("{c:e}")).collect();
+            line("pose_cov", &m.pose.pose, &m.header, format!(",\"covariance\":[{}]", cov.join(",")))
+        }),
         other => fail(&format!("--type {other}: pose or pose_cov")),
     }
     Ok(())
