@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from schemas.codec import CODECS
-from schemas.messages import Odometry, Pose, Twist
+from schemas.messages import Belief, NeighborBelief, Odometry, Pose, Twist
 from services.config.settings import SettingsError, convert
 from services.real.gateways.ros2 import Ros2Gateway, Ros2GatewaySettings, stop_robot, twist_of
 from services.real.protocols import ros2
@@ -231,3 +231,48 @@ def test_view_publishes_every_robots_pose_as_pose_stamped(bus) -> None:  # type:
     p = got[0]
     assert (p.x, p.y, p.t, p.frame_id) == (0.4, -0.3, 1700000000.5, "arena") and math.isclose(p.theta, 2.0, abs_tol=1e-12)
     assert final["robots"] == 1 and final["poses"] >= 1 and final["unnamed"] == 2
+
+
+@pytest.mark.parametrize("beliefs", [True, False])
+def test_view_beliefs_are_stamped_with_the_belief_and_each_robot_keeps_one_namespace(bus, beliefs: bool) -> None:  # type: ignore[no-untyped-def]
+    """r-0 and r_0 would share /swarm/demo/r_0: the first to come (r-0) keeps it, and r_0's pose and beliefs are
+    refused; r-0's beliefs of r-1 and r_1 would share one topic: the second is refused; the stamp is the belief's
+    own time, not its pose's. Without --beliefs nothing of that is subscribed."""
+    v_session, test_session, _ = bus
+    got: list[object] = []
+    key = ros2.data_key("rmw_zenoh", 0, "/swarm/demo/r_0/belief/r_1", ros2.POSE_WITH_COVARIANCE_STAMPED)
+    test_session.declare_subscriber(key, lambda s: got.append(ros2.typestore().deserialize_cdr(s.payload.to_bytes(), ros2.POSE_WITH_COVARIANCE_STAMPED)))
+    view = Ros2View(v_session, convert({"beliefs": beliefs}, Ros2ViewSettings))
+    nbs = [NeighborBelief(neighbor=n, x=0.5, y=0.0, cov_xx=0.01, cov_xy=0.0, cov_yy=0.02, ess=9.0) for n in ("r-1", "r_1")]
+
+    def pose(robot: str, seq: int) -> None:
+        test_session.put(f"swarm/demo/{robot}/pose", CODECS["pose"].encode(Pose(robot=robot, t=100.0 + seq, seq=seq, x=1.0, y=2.0, theta=0.0)))
+
+    def belief(robot: str, seq: int) -> None:
+        test_session.put(f"swarm/demo/{robot}/belief", CODECS["belief"].encode(Belief(robot=robot, t=100.25 + seq, seq=seq, neighbors=nbs)))
+
+    with serving(view) as final:
+        time.sleep(0.3)
+        seq = 0
+        while seq < 100 and view.counters()["poses"] < 3:
+            pose("r-0", seq)
+            belief("r-0", seq)
+            seq += 1
+            time.sleep(0.02)
+        for i in range(3):
+            pose("r_0", i)
+        wait_for(lambda: view.counters()["unnamed"] == 3, 5.0, lambda: f"r_0's three poses refused {view.counters()}")
+        for i in range(3):  # r_0's pose is known (refused, not published): its beliefs are drawn, and refused
+            belief("r_0", i)
+        if beliefs:
+            # per r-0 belief: r-1 published, r_1 refused (the topic is r-1's); per r_0 belief: both (its namespace is r-0's)
+            wait_for(lambda: got and view.counters()["unnamed_beliefs"] == view.counters()["beliefs"] + 6, 5.0, lambda: f"{view.counters()}")
+    assert final["robots"] == 1 and final["unnamed"] == 3, final
+    if not beliefs:
+        assert final["beliefs"] == final["beliefs_without_pose"] == final["unnamed_beliefs"] == 0 and not got, final
+        return
+    assert final["beliefs"] >= 1 and final["unnamed_beliefs"] == final["beliefs"] + 6, final
+    m = got[0]
+    assert (m.pose.pose.position.x, m.pose.pose.position.y) == (1.5, 2.0)  # type: ignore[attr-defined]
+    stamp = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9  # type: ignore[attr-defined]
+    assert math.isclose(stamp % 1.0, 0.25, abs_tol=1e-6), stamp  # the belief's t (x.25), not the pose's (x.0)

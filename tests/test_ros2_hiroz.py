@@ -146,7 +146,7 @@ def test_hiroz_decodes_our_beliefs_in_the_arena_frame(procs, lab) -> None:  # ty
     seq = 0
     while listener.poll() is None and seq < 300:
         pose_pub.put(CODECS["pose"].encode(Pose(robot="r0", t=1700000000.0 + seq, seq=seq, x=0.25, y=-0.75, theta=th, source="tracker")))
-        belief_pub.put(CODECS["belief"].encode(Belief(robot="r0", t=1700000000.0 + seq, seq=seq, neighbors=[no_name, nb], controller="bayesian")))
+        belief_pub.put(CODECS["belief"].encode(Belief(robot="r0", t=1700000000.5 + seq, seq=seq, neighbors=[no_name, nb], controller="bayesian")))
         stray.put(CODECS["belief"].encode(Belief(robot="r2", t=1700000000.0 + seq, seq=seq, neighbors=[nb])))
         seq += 1
         time.sleep(0.05)
@@ -160,7 +160,9 @@ def test_hiroz_decodes_our_beliefs_in_the_arena_frame(procs, lab) -> None:  # ty
     want_cov = [[sum(rot[i][a] * sigma[a][b] * rot[j][b] for a in range(2) for b in range(2)) for j in range(2)] for i in range(2)]
     assert len(got) == 2, got
     for e in got:
-        assert e["frame_id"] == "arena" and e["stamp"] >= 1700000000.0 and e["yaw"] == 0.0, e
+        # stamped with the belief's own time (x.5), not its pose's (x.0); the heading not estimated: identity orientation
+        assert e["frame_id"] == "arena" and e["stamp"] >= 1700000000.0 and math.isclose(e["stamp"] % 1.0, 0.5, abs_tol=1e-5), e
+        assert e["yaw"] == 0.0, e
         assert math.isclose(e["x"], want_x, abs_tol=1e-9) and math.isclose(e["y"], want_y, abs_tol=1e-9), e
         cov = e["covariance"]
         assert len(cov) == 36 and cov[35] == 1e6 and cov[14] == cov[21] == cov[28] == 0.0, cov  # z, roll, pitch exact
@@ -176,7 +178,7 @@ def test_hiroz_decodes_our_beliefs_in_the_arena_frame(procs, lab) -> None:  # ty
     final = view.wait_for_line("ros2 view counters")
     counters = {k: int(v) for k, v in (p.strip().rsplit(" ", 1) for p in final.split(":", 1)[1].split(","))}
     assert counters["beliefs"] >= 2 and counters["beliefs_without_pose"] >= 1 and counters["rejected"] >= 1, final
-    assert counters["robots"] == 1 and counters["unnamed"] >= 1, final  # r0's belief of 3pi, each time
+    assert counters["robots"] == 1 and counters["unnamed_beliefs"] >= 1 and counters["unnamed"] == 0, final  # r0's belief of 3pi
 
 
 def test_a_killed_gateway_leaves_the_robot_driving_until_stop_robot(procs, lab) -> None:  # type: ignore[no-untyped-def]

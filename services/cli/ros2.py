@@ -84,8 +84,9 @@ def _tracker_arguments(p: argparse.ArgumentParser) -> None:
 
 def _view_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prefix", metavar="TOPIC", help="the topics' prefix: <prefix>/<robot>/pose (default /swarm/<swarm>)")
-    p.add_argument("--beliefs", action="store_true", default=None,
-                   help="also each agent's beliefs: <prefix>/<observer>/belief/<neighbour> (PoseWithCovarianceStamped, arena frame)")
+    p.add_argument("--beliefs", action=argparse.BooleanOptionalAction, default=None,
+                   help="also each agent's beliefs: <prefix>/<observer>/belief/<neighbour> (PoseWithCovarianceStamped, arena frame; "
+                        "one publisher per observer and neighbour) (default: off; --no-beliefs overrides a --settings file)")  # fmt: skip
     p.add_argument("--frame-id", help="the poses' frame (default arena)")
     _transport(p)
     p.add_argument("--status-every", type=positive_float, help="log the counters every S seconds (default 10)")

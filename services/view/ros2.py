@@ -9,11 +9,14 @@ swarm (over rmw_zenoh natively; over DDS through zenoh-plugin-ros2dds). With ``b
 the observer's latest pose (:func:`services.view.arena.belief_in_arena`, as the other views draw it) and each
 neighbour's estimate published on ``<prefix>/<observer>/belief/<neighbour>``: the position and its x/y covariance,
 the heading not estimated (its variance :data:`~services.real.protocols.ros2.UNKNOWN_VARIANCE`). A belief whose
-observer's pose is not known yet is counted (``beliefs_without_pose``), not published.
+observer's pose is not known yet is counted (``beliefs_without_pose``), not published; one is drawn from the
+observer's latest pose however old (a robot the tracker lost keeps its last). One publisher (and one ROS 2 graph
+entry) per observer and neighbour: N x K for N robots of K neighbours each, kept for the view's life.
 
 A robot whose name is not a ROS 2 name is published with ``-`` as ``_`` (``r-0`` -> ``r_0``); one that still is
-not (``3pi``), or that would share another's topic (``r-0`` beside ``r_0``), is not published: counted
-(``unnamed``) and named in one warning. Bad payloads are counted by the codec (``rejected``), never a crash.
+not (``3pi``), or that would share another's namespace (``r-0`` beside ``r_0``: the first to come keeps it), is
+not published: counted (``unnamed`` for poses, ``unnamed_beliefs`` for a belief's neighbours) and named in one
+warning. Bad payloads, and a pose or belief whose robot is not its key's, are counted (``rejected``), never a crash.
 """
 
 from __future__ import annotations
@@ -64,34 +67,42 @@ class Ros2View:
         self.s = s
         self.keys = Keys(s.swarm)
         self.rejections = Rejections()
-        self.stats = {"poses": 0, "beliefs": 0, "beliefs_without_pose": 0, "unnamed": 0}
+        self.stats = {"poses": 0, "beliefs": 0, "beliefs_without_pose": 0, "unnamed": 0, "unnamed_beliefs": 0}
         # per topic's owner ((robot,) for its pose, (observer, neighbour) for a belief): None for one ROS 2 cannot
         # name (counted, warned once)
         self._pubs: dict[tuple[str, ...], RosPublisher | None] = {}
         self._topics: dict[str, tuple[str, ...]] = {}  # topic -> its owner
+        self._namespaces: dict[str, str] = {}  # <prefix>/<name> -> the one robot whose topics live under it
         self._poses: dict[str, Pose] = {}  # each robot's latest pose: where its beliefs are drawn from
         self._lock = threading.Lock()
         self._closed = False
 
     def counters(self) -> dict[str, int]:
-        robots = sum(p is not None for owner, p in self._pubs.items() if len(owner) == 1)
-        return {**self.stats, "robots": robots, "rejected": self.rejections.total}
+        with self._lock:  # (the callbacks' threads add publishers)
+            robots = sum(p is not None for owner, p in self._pubs.items() if len(owner) == 1)
+            return {**self.stats, "robots": robots, "rejected": self.rejections.total}
 
     def _publisher(self, node: RosNode, owner: tuple[str, ...]) -> RosPublisher | None:
-        """The publisher of ``owner``'s topic, declared on its first message (under the lock), or None (warned)."""
+        """The publisher of ``owner``'s topic, declared on its first message (under the lock), or None (warned once).
+        A robot's topics all live under one namespace of its own: ``r-0`` and ``r_0`` would share one, so the second
+        to come gets none (its pose and its beliefs alike)."""
         if owner in self._pubs:
             return self._pubs[owner]
         names = [n.replace("-", "_") for n in owner]
-        topic = f"{self.s.topic_prefix}/{names[0]}/pose" if len(owner) == 1 else f"{self.s.topic_prefix}/{names[0]}/belief/{names[1]}"
+        space = f"{self.s.topic_prefix}/{names[0]}"
+        topic = f"{space}/pose" if len(owner) == 1 else f"{space}/belief/{names[1]}"
         pub = None
         try:
             check_topic(topic)
+            if self._namespaces.get(space, owner[0]) != owner[0]:
+                raise ValueError(f"{space} is robot {self._namespaces[space]}'s")
             if topic in self._topics:
                 raise ValueError(f"{topic} is already {'/'.join(self._topics[topic])}'s")
         except ValueError as exc:
             what = f"robot {owner[0]}" if len(owner) == 1 else f"{owner[0]}'s belief of {owner[1]}"
             log.warning("%s is not published to ROS 2: %s", what, exc)
         else:
+            self._namespaces[space] = owner[0]
             self._topics[topic] = owner
             pub = node.publisher(topic, POSE_STAMPED if len(owner) == 1 else POSE_WITH_COVARIANCE_STAMPED)  # its tokens show it in the graph
         self._pubs[owner] = pub
@@ -120,7 +131,7 @@ class Ros2View:
             for nb in belief.neighbors:
                 pub = self._publisher(node, (belief.robot, nb.neighbor))
                 if pub is None:
-                    self.stats["unnamed"] += 1
+                    self.stats["unnamed_beliefs"] += 1
                     continue
                 mean, cov = belief_in_arena(pose, nb)
                 pub.publish(encode_pose_with_covariance(float(mean[0]), float(mean[1]), cov, belief.t, self.s.frame_id))
