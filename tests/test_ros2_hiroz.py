@@ -193,7 +193,18 @@ def test_a_killed_gateway_leaves_the_robot_driving_until_stop_robot(procs, lab) 
                       [e for e in events(robot, "cmd_vel") if e["u"] > 0.079])[1], 10.0, "the robot driven")  # fmt: skip
     gw.send_signal(signal.SIGKILL)
     gw.wait(5)
-    n = len(events(robot, "cmd_vel"))
+    # a twist the gateway put just before it died may still be on its way (through zenohd, then the robot's stdout):
+    # counted once nothing has come for 0.2 s; after that, nothing more comes
+    quiet = [len(events(robot, "cmd_vel")), time.monotonic()]
+
+    def settled() -> bool:
+        now = len(events(robot, "cmd_vel"))
+        if now != quiet[0]:
+            quiet[:] = [now, time.monotonic()]
+        return time.monotonic() - quiet[1] >= 0.2
+
+    wait_for(settled, 5.0, "the robot's commands settled after the kill")
+    n = quiet[0]
     time.sleep(0.5)
     assert len(events(robot, "cmd_vel")) == n and events(robot, "cmd_vel")[-1]["u"] > 0  # nothing stopped it: its last command stands
     assert stop_robot(session, convert({"robot": "r0"}, Ros2GatewaySettings))
